@@ -1,0 +1,56 @@
+"""Shared test helpers: where the fixtures are, and whether torch may be skipped.
+
+Under `.ci/run`, S2M_REQUIRE_TORCH=1 and S2M_FIXTURES point at ../shared/fixtures: a test that
+would skip for want of torch or of shared/ fails instead, so CI cannot pass by skipping.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+SHARED = Path(os.environ.get("S2M_SHARED", REPO.parent / "shared"))
+
+
+def _missing(reason: str) -> None:
+    if os.environ.get("S2M_REQUIRE_TORCH") == "1":
+        pytest.fail(f"{reason} (S2M_REQUIRE_TORCH=1 forbids skipping)")
+    pytest.skip(reason)
+
+
+def require_torch():
+    """Import and return torch, or skip (fail under S2M_REQUIRE_TORCH=1)."""
+    try:
+        import torch
+    except ImportError:
+        _missing("torch is not installed: pip install -e .[parity]")
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    return torch
+
+
+def shared_path(*parts: str) -> Path:
+    """A path under ../shared (fixtures come from $S2M_FIXTURES when set), or skip/fail."""
+    if parts and parts[0] == "fixtures" and os.environ.get("S2M_FIXTURES"):
+        p = Path(os.environ["S2M_FIXTURES"]).joinpath(*parts[1:])
+    else:
+        p = SHARED.joinpath(*parts)
+    if not p.exists():
+        _missing(f"{p} not found: tests read shared data from ../shared (or $S2M_FIXTURES)")
+    return p
+
+
+@pytest.fixture
+def official_dir() -> Path:
+    return shared_path("fixtures", "official")
+
+
+@pytest.fixture
+def recordings_dir() -> Path:
+    return shared_path("recordings")
+
+
+@pytest.fixture
+def skeletons_dir() -> Path:
+    return shared_path("skeletons")
