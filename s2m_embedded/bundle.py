@@ -1,0 +1,205 @@
+"""The `.s2m.npz` model bundle: the one file format between the converter and the runtime.
+
+A bundle is a NumPy `.npz` (a zip of `.npy` arrays, loadable with `allow_pickle=False`):
+
+- `__manifest__`: uint8 array holding UTF-8 JSON:
+  `{"format": "s2m-bundle", "version": 1, "config": {...authors' copy_config.json...},
+    "normalizer": {"id": int, "poses_mean": [66], "poses_std": [66], "insoles_mean": [50],
+                   "insoles_std": [50], "distances_mean": [21], "distances_std": [21]},
+    "normalizer_id": int, "sources": {"model_prior.pth": {"sha256": ..., "bytes": ...}, ...},
+    "converter": "s2m-convert <version>", "parameters": {"model_prior": n, ...}}`
+- one float32 array per checkpoint tensor, named `<network>/<authors' key>`, network being the
+  checkpoint's file stem (`model_prior`, `model`, `model_trans`). The `normalizer_id` buffers
+  live in the manifest, not as arrays.
+
+`expected_shapes(config)` is the single statement of which tensors each network has; the
+converter checks checkpoints against it and the runtime checks bundles against it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Any, Dict, List, Tuple
+
+import numpy as np
+
+from .errors import S2MError
+
+FORMAT_NAME = "s2m-bundle"
+FORMAT_VERSION = 1
+MANIFEST_KEY = "__manifest__"
+NETWORKS = ("model_prior", "model", "model_trans")
+CONDITION_COMPONENTS = (  # REFERENCE §1 fixed order, with each component's feature count
+    ("lpressure_toes", 8), ("lpressure_heel", 8), ("limu", 6), ("lothers", 3),
+    ("rpressure_toes", 8), ("rpressure_heel", 8), ("rimu", 6), ("rothers", 3),
+)
+CROSS_HEADS = 8  # the cross-attention always has one head per insole component
+NORMALIZER_FIELDS = {
+    "poses_mean": 66, "poses_std": 66, "insoles_mean": 50, "insoles_std": 50,
+    "distances_mean": 21, "distances_std": 21,
+}
+REQUIRED_CONFIG = (
+    "input_dim", "input_T", "output_dim", "hidden_dim", "num_layers", "transformer_n_heads",
+    "transformer_d_ff", "diffusion_T",
+)
+
+Shape = Tuple[int, ...]
+
+
+def check_config(config: Dict[str, Any], where: str) -> None:
+    """Refuse a config this runtime cannot run, naming the key."""
+    missing = [k for k in REQUIRED_CONFIG if k not in config]
+    if missing:
+        raise S2MError(f"{where}: config lacks {', '.join(missing)}; is this a Step2Motion copy_config.json?")
+    for k in REQUIRED_CONFIG:
+        if not isinstance(config[k], int) or isinstance(config[k], bool) or config[k] <= 0:
+            raise S2MError(f"{where}: config {k} = {config[k]!r}, a positive integer expected")
+    if (config["input_dim"], config["output_dim"]) != (50, 66):
+        raise S2MError(f"{where}: input_dim/output_dim are {config['input_dim']}/{config['output_dim']}, 50/66 expected")
+    d, heads, W = config["hidden_dim"], config["transformer_n_heads"], config["input_T"]
+    if d % heads or d % CROSS_HEADS:
+        raise S2MError(f"{where}: hidden_dim {d} must divide by transformer_n_heads {heads} and by {CROSS_HEADS}")
+    if W % 2:
+        raise S2MError(f"{where}: input_T {W} must be even (windows overlap by half)")
+    if config.get("prediction_mode", "x0") != "x0":
+        raise S2MError(f"{where}: prediction_mode {config['prediction_mode']!r}: only 'x0' models are supported")
+    if config.get("model_type", "transformer") != "transformer":
+        raise S2MError(f"{where}: model_type {config['model_type']!r}: only 'transformer' models are supported")
+
+
+def _linear(prefix: str, n_in: int, n_out: int, bias: bool = True) -> Dict[str, Shape]:
+    out = {f"{prefix}.weight": (n_out, n_in)}
+    if bias:
+        out[f"{prefix}.bias"] = (n_out,)
+    return out
+
+
+def _norm(prefix: str, d: int) -> Dict[str, Shape]:
+    return {f"{prefix}.weight": (d,), f"{prefix}.bias": (d,)}
+
+
+def _self_attention(prefix: str, d: int) -> Dict[str, Shape]:
+    return {
+        f"{prefix}.in_proj_weight": (3 * d, d),
+        f"{prefix}.in_proj_bias": (3 * d,),
+        **_linear(f"{prefix}.out_proj", d, d),
+    }
+
+
+def expected_shapes(config: Dict[str, Any]) -> Dict[str, Dict[str, Shape]]:
+    """network -> {authors' key: shape} for every tensor but `normalizer_id` (REFERENCE §2)."""
+    d, dff, L = config["hidden_dim"], config["transformer_d_ff"], config["num_layers"]
+    W, T = config["input_T"], config["diffusion_T"]
+    dk = d // CROSS_HEADS
+
+    prior: Dict[str, Shape] = {
+        **_linear("left_leg_emb", 12, d), **_linear("right_leg_emb", 12, d), **_linear("body_emb", 39, d),
+        **_linear("timestep_emb.0", d, d), **_linear("timestep_emb.2", d, d),
+        "temporal_pe.positional_encoding": (max(W, T + 1), d),
+    }
+    for l in range(L):
+        p = f"decoder_layers.{l}"
+        prior.update(_self_attention(f"{p}.self_attn", d))
+        prior.update({**_linear(f"{p}.linear1", d, dff), **_linear(f"{p}.linear2", dff, d)})
+        prior.update({**_linear(f"{p}.linear_tmp", d, d), **_norm(f"{p}.norm1", d), **_norm(f"{p}.norm3", d)})
+    prior.update({**_linear("out_proj_left_leg", d, 12), **_linear("out_proj_right_leg", d, 12)})
+    prior.update(_linear("out_proj_body", d, 39))
+
+    cond: Dict[str, Shape] = {"temporal_pe.positional_encoding": (W, d)}
+    for name, n_in in CONDITION_COMPONENTS:
+        p = f"condition_emb_{name}"
+        cond.update({**_linear(f"{p}.0", n_in, d), **_linear(f"{p}.2", d, d), **_linear(f"{p}.4", d, d)})
+    for l in range(L):
+        p = f"decoder_layers.{l}.cross_attn"
+        for x in "qkv":
+            cond[f"{p}.proj_{x}"] = (CROSS_HEADS, d, dk)
+            cond[f"{p}.bias_{x}"] = (1, CROSS_HEADS, 1, dk)
+        cond[f"{p}.scale"] = (1,)
+        cond[f"{p}.output_proj.weight"] = (d, d)
+        cond.update(_norm(f"decoder_layers.{l}.norm", d))
+
+    trans: Dict[str, Shape] = {
+        "temporal_pe.positional_encoding": (W, d),
+        **_linear("input_emb.0", 12, d), **_linear("input_emb.2", d, d),
+        **_self_attention("encoder.layers.0.self_attn", d),
+        **_linear("encoder.layers.0.linear1", d, dff), **_linear("encoder.layers.0.linear2", dff, d),
+        **_norm("encoder.layers.0.norm1", d), **_norm("encoder.layers.0.norm2", d),
+        **_linear("linear", d, 3),
+    }
+    return {"model_prior": prior, "model": cond, "model_trans": trans}
+
+
+def shape_problems(network: str, arrays: Dict[str, np.ndarray], expected: Dict[str, Shape]) -> List[str]:
+    """Missing, unexpected and mismatched keys of one network, as short phrases."""
+    problems = [f"{network}: missing {k} {list(s)}" for k, s in expected.items() if k not in arrays]
+    problems += [f"{network}: unexpected {k}" for k in arrays if k not in expected]
+    problems += [
+        f"{network}: {k} is {list(arrays[k].shape)}, {list(s)} expected"
+        for k, s in expected.items()
+        if k in arrays and tuple(arrays[k].shape) != tuple(s)
+    ]
+    return problems
+
+
+def write(path: "str | Path", manifest: Dict[str, Any], arrays: Dict[str, Dict[str, np.ndarray]]) -> None:
+    """Write a bundle atomically: a crash never leaves a file that looks complete."""
+    path = Path(path)
+    manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, **manifest}
+    flat = {f"{net}/{k}": np.ascontiguousarray(v, np.float32) for net, a in arrays.items() for k, v in a.items()}
+    flat[MANIFEST_KEY] = np.frombuffer(json.dumps(manifest, sort_keys=True).encode(), np.uint8)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".partial", dir=path.parent or ".")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **flat)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def read(path: "str | Path") -> Tuple[Dict[str, Any], Dict[str, Dict[str, np.ndarray]]]:
+    """Read and validate a bundle: (manifest, network -> {key: float32 array})."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            if MANIFEST_KEY not in npz.files:
+                raise S2MError(f"{path}: not an s2m bundle (no manifest); convert checkpoints with s2m-convert")
+            manifest = json.loads(bytes(npz[MANIFEST_KEY]).decode())
+            flat = {k: npz[k] for k in npz.files if k != MANIFEST_KEY}
+    except S2MError:
+        raise
+    except FileNotFoundError:
+        raise S2MError(f"{path}: no such bundle") from None
+    except (zipfile.BadZipFile, EOFError, ValueError, OSError, UnicodeDecodeError) as e:
+        raise S2MError(f"{path}: truncated or not an s2m bundle ({type(e).__name__}); convert it again") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
+        raise S2MError(f"{path}: not an s2m bundle (format {manifest.get('format')!r})")
+    if manifest.get("version") != FORMAT_VERSION:
+        raise S2MError(
+            f"{path}: bundle format version {manifest.get('version')}, this runtime reads {FORMAT_VERSION}; "
+            "convert the checkpoints again with this s2m-convert"
+        )
+    config = manifest.get("config")
+    if not isinstance(config, dict):
+        raise S2MError(f"{path}: manifest has no config")
+    check_config(config, str(path))
+    arrays: Dict[str, Dict[str, np.ndarray]] = {net: {} for net in NETWORKS}
+    for k, v in flat.items():
+        net, _, key = k.partition("/")
+        if net not in arrays or v.dtype != np.float32:
+            raise S2MError(f"{path}: unexpected array {k} ({v.dtype}); the bundle is damaged")
+        arrays[net][key] = v
+    expected = expected_shapes(config)
+    problems = [p for net in NETWORKS for p in shape_problems(net, arrays[net], expected[net])]
+    if problems:
+        raise S2MError(f"{path}: bundle does not match its config: " + "; ".join(problems[:6]))
+    norm = manifest.get("normalizer", {})
+    for k, n in NORMALIZER_FIELDS.items():
+        if len(norm.get(k, ())) != n:
+            raise S2MError(f"{path}: manifest normalizer {k} must have {n} values")
+    return manifest, arrays

@@ -1,0 +1,49 @@
+"""`s2m info BUNDLE`: what a converted bundle holds and where it came from."""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+from pathlib import Path
+
+from . import bundle
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("bundle", help="a .s2m.npz written by s2m-convert")
+    p.add_argument("--json", action="store_true", help="print the manifest summary as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    path = Path(args.bundle)
+    manifest, arrays = bundle.read(path)
+    data = path.read_bytes()
+    cfg = manifest["config"]
+    counts = {net: int(sum(v.size for v in a.values())) for net, a in arrays.items()}
+    summary = {
+        "bundle": str(path),
+        "format": f"{manifest['format']} v{manifest['version']}",
+        "bytes": len(data),
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "normalizer_id": manifest["normalizer_id"],
+        "converter": manifest.get("converter"),
+        "parameters": counts,
+        "config": {k: cfg[k] for k in bundle.REQUIRED_CONFIG + ("prediction_mode", "p_uncond", "name")
+                   if k in cfg},
+        "sources": manifest.get("sources", {}),
+    }
+    if args.json:
+        print(json.dumps(summary, indent=1))
+        return 0
+    print(f"{path}  ({summary['format']}, {len(data) / 1e6:.2f} MB)")
+    print(f"  sha256         {summary['sha256']}")
+    print(f"  normalizer id  {summary['normalizer_id']}")
+    print(f"  converter      {summary['converter']}")
+    for k, v in summary["config"].items():
+        print(f"  {k:<20} {v}")
+    for net, n in counts.items():
+        print(f"  parameters  {net:<12} {n:>10,}")
+    print(f"  parameters  {'total':<12} {sum(counts.values()):>10,}")
+    for name, src in summary["sources"].items():
+        print(f"  source  {name:<24} sha256 {src['sha256'][:16]}…")
+    return 0

@@ -1,0 +1,104 @@
+"""Elementwise kernels of the transformer: exact GELU, LayerNorm, softmax, and their threading.
+
+A naive NumPy transformer at Step2Motion's size spends more time here than in matrix products:
+every NumPy operation is a pass over memory and a temporary. These kernels work in place on
+float32 buffers, and `RowSplitter` runs the same kernel on two halves of the rows in two
+threads (NumPy releases the GIL inside its loops), so both cores work on the elementwise part
+too, while BLAS already threads the matrix products.
+"""
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable
+
+import numpy as np
+
+LN_EPS = 1e-5  # torch.nn.LayerNorm default, used by every norm of the authors' networks
+
+# Normal upper tail Q(a) = phi(a) * t * P(t), t = 1 / (1 + p a), a >= 0: the classic five-term
+# approximation of the normal distribution (Abramowitz & Stegun 26.2.17, |error| < 7.5e-8,
+# below float32 resolution of values near 1). The 1/sqrt(2 pi) of phi is folded into P.
+_P = 0.2316419
+_B = np.array([0.319381530, -0.356563782, 1.781477937, -1.821255978, 1.330274429]) / math.sqrt(2 * math.pi)
+_B32 = [np.float32(b) for b in _B]
+
+
+def gelu_(x: np.ndarray, a: np.ndarray, t: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Exact (erf) GELU, x * Phi(x), in place on x; a, t, poly are scratch of x's shape.
+
+    gelu(x) = max(x, 0) - |x| Q(|x|), which is x - x Q(x) for x >= 0 and x Q(-x) = x Phi(x)
+    for x < 0, so one tail evaluation on |x| serves both signs.
+    """
+    np.abs(x, out=a)
+    np.multiply(a, np.float32(_P), out=t)
+    t += np.float32(1.0)
+    np.reciprocal(t, out=t)  # t = 1 / (1 + p |x|)
+    np.multiply(t, _B32[4], out=poly)
+    for b in _B32[3::-1]:
+        poly += b
+        poly *= t
+    np.multiply(a, a, out=t)  # t is free again: phi(|x|) without its constant, exp(-x^2 / 2)
+    t *= np.float32(-0.5)
+    np.exp(t, out=t)
+    poly *= t
+    poly *= a  # |x| Q(|x|)
+    np.maximum(x, np.float32(0.0), out=x)
+    x -= poly
+    return x
+
+
+def standardize_(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """LayerNorm without its affine part over the last axis: out = (x - mean) / sqrt(var + eps).
+
+    The affine part (gamma, beta) is folded into the linear layer that follows every norm.
+    """
+    d = x.shape[-1]
+    mean = x.mean(axis=-1, keepdims=True)
+    np.subtract(x, mean, out=out)
+    var = np.einsum("...i,...i->...", out, out)[..., None]  # sum of squares without a temporary
+    var *= np.float32(1.0 / d)
+    var += np.float32(LN_EPS)
+    np.sqrt(var, out=var)
+    np.reciprocal(var, out=var)
+    out *= var
+    return out
+
+
+def softmax_rows_(s: np.ndarray) -> np.ndarray:
+    """exp(s - rowmax) in place over the last axis; returns the row sums [..., 1].
+
+    The division is left to the caller, who applies it to the much smaller (P V) product.
+    """
+    m = s.max(axis=-1, keepdims=True)
+    np.subtract(s, m, out=s)
+    np.exp(s, out=s)
+    return s.sum(axis=-1, keepdims=True)
+
+
+class RowSplitter:
+    """Runs an in-place kernel over row blocks of arrays in parallel threads."""
+
+    def __init__(self, threads: "int | None" = None, min_rows: int = 64) -> None:
+        n = threads if threads is not None else int(os.environ.get("S2M_THREADS", os.cpu_count() or 1))
+        self.threads = max(1, n)
+        self.min_rows = min_rows
+        self._pool = ThreadPoolExecutor(self.threads - 1) if self.threads > 1 else None
+
+    def __call__(self, fn: Callable[..., object], *arrays: np.ndarray) -> None:
+        """fn(*row_block_of_each_array) for blocks of axis 0 (arrays flattened to 2-D rows)."""
+        flat = [a.reshape(-1, a.shape[-1]) for a in arrays]
+        rows = flat[0].shape[0]
+        n = min(self.threads, rows // self.min_rows) if self._pool is not None else 1
+        if n <= 1:
+            fn(*flat)
+            return
+        edges = [rows * i // n for i in range(n + 1)]
+        jobs = [
+            self._pool.submit(fn, *(a[edges[i]: edges[i + 1]] for a in flat))  # type: ignore[union-attr]
+            for i in range(1, n)
+        ]
+        fn(*(a[edges[0]: edges[1]] for a in flat))
+        for j in jobs:
+            j.result()

@@ -1,0 +1,299 @@
+"""Step2Motion's three networks in float32 NumPy (REFERENCE §3), loaded from an `.s2m.npz` bundle.
+
+Parameters are kept under the authors' checkpoint names (`model_prior/decoder_layers.0.linear1.weight`
+...). At load time each network is *prepared* once: weights transposed to [in, out], LayerNorm
+gammas and betas folded into the linear layer that follows the norm, the attention scale folded
+into the query projection, the timestep path (`timestep_emb` then every layer's `linear_tmp`)
+tabulated for all T steps. The forward pass below then only does matrix products and a few
+in-place elementwise kernels (kernels.py).
+
+Shapes: B windows, W frames per window, N = 3W pose tokens, d hidden size, H self-attention
+heads, 8 cross-attention heads (one per insole component), dk = d / 8.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, Optional, Tuple
+
+import numpy as np
+
+from . import bundle
+from .errors import S2MError
+from .kernels import RowSplitter, gelu_, softmax_rows_, standardize_
+from .normalizer import Normalizer
+
+F32 = np.float32
+# Slices of the 50 insole features feeding the 8 conditioning MLPs, in the network's order (§1).
+CONDITION_SLICES = (slice(8, 16), slice(0, 8), slice(16, 22), slice(22, 25),
+                    slice(33, 41), slice(25, 33), slice(41, 47), slice(47, 50))
+IMU_FEATURES = np.r_[16:22, 41:47]  # both IMUs: the displacement predictor's input
+POSE_PARTS = ((0, 12, "left_leg"), (12, 24, "right_leg"), (24, 63, "body"))
+
+
+@dataclass
+class Condition:
+    """Everything about one batch of insole windows that does not change across diffusion steps."""
+
+    embeddings: np.ndarray  # [B, 8, W, d]: the eight insole embeddings C_i
+    keys_t: Tuple[np.ndarray, ...]  # per layer [B, 8, dk, W]: K_i transposed, ready for Q K^T
+    values: Tuple[np.ndarray, ...]  # per layer [B, 8, W, dk]
+
+    @property
+    def batch(self) -> int:
+        return self.embeddings.shape[0]
+
+    def take(self, rows: np.ndarray) -> "Condition":
+        """The condition of a subset (or repetition) of the windows."""
+        return Condition(self.embeddings[rows], tuple(k[rows] for k in self.keys_t),
+                         tuple(v[rows] for v in self.values))
+
+
+def _lin(p: Dict[str, np.ndarray], name: str) -> Tuple[np.ndarray, np.ndarray]:
+    """(W^T [in, out], b [out]) of an authors' Linear; zero bias where it has none."""
+    w = p[f"{name}.weight"]
+    b = p.get(f"{name}.bias", np.zeros(w.shape[0], F32))
+    return np.ascontiguousarray(w.T), b.astype(F32)
+
+
+def _fold_norm(p: Dict[str, np.ndarray], norm: str, w_t: np.ndarray, b: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Linear(LayerNorm(x)) = Linear'(standardize(x)): gamma scales W's input rows, beta moves into b."""
+    g, beta = p[f"{norm}.weight"], p[f"{norm}.bias"]
+    return np.ascontiguousarray(g[:, None] * w_t, F32), (b + beta @ w_t).astype(F32)
+
+
+def _gelu(x: np.ndarray, split: RowSplitter) -> np.ndarray:
+    scratch = np.empty((3,) + x.shape, F32)
+    split(gelu_, x, scratch[0], scratch[1], scratch[2])
+    return x
+
+
+def _standardize(x: np.ndarray, split: RowSplitter) -> np.ndarray:
+    out = np.empty_like(x)
+    split(standardize_, x, out)
+    return out
+
+
+def _attend(q: np.ndarray, k_t: np.ndarray, v: np.ndarray, split: RowSplitter) -> np.ndarray:
+    """softmax(q k^T) v with the scale already in q.  q [B, h, Nq, e], k_t [B, h, e, Nk], v [B, h, Nk, e]."""
+    s = np.matmul(q, k_t)  # [B, h, Nq, Nk]
+    sums = np.empty(s.shape[:-1] + (1,), F32)
+
+    def block(rows: np.ndarray, out: np.ndarray) -> None:
+        out[...] = softmax_rows_(rows)
+
+    split(block, s, sums)
+    o = np.matmul(s, v)  # [B, h, Nq, e]
+    o /= sums
+    return o
+
+
+def _mha(p: Dict[str, Any], x: np.ndarray, split: RowSplitter) -> np.ndarray:
+    """torch MultiheadAttention (packed in_proj), on already-standardized x.  [B, N, d] -> [B, N, d]."""
+    B, N, d = x.shape
+    H = p["heads"]
+    qkv = x.reshape(B * N, d) @ p["in_w"] + p["in_b"]  # [B N, 3d]
+    qkv = qkv.reshape(B, N, 3, H, d // H)
+    q = qkv[:, :, 0].transpose(0, 2, 1, 3)  # [B, H, N, e]
+    k_t = qkv[:, :, 1].transpose(0, 2, 3, 1)  # [B, H, e, N]
+    v = qkv[:, :, 2].transpose(0, 2, 1, 3)
+    o = _attend(q, k_t, v, split).transpose(0, 2, 1, 3).reshape(B * N, d)  # heads concatenated
+    return (o @ p["out_w"]).reshape(B, N, d)  # out_proj bias is added by the caller
+
+
+def _prepare_mha(p: Dict[str, np.ndarray], prefix: str, norm: Optional[str], heads: int) -> Dict[str, Any]:
+    in_w = np.ascontiguousarray(p[f"{prefix}.in_proj_weight"].T)  # [d, 3d]: q, k, v columns
+    in_b = p[f"{prefix}.in_proj_bias"].copy()
+    if norm is not None:
+        in_w, in_b = _fold_norm(p, norm, in_w, in_b)
+    d = in_w.shape[0]
+    scale = F32(1.0 / np.sqrt(d // heads))
+    in_w[:, :d] *= scale
+    in_b[:d] *= scale
+    out_w, out_b = _lin(p, f"{prefix}.out_proj")
+    return {"heads": heads, "in_w": in_w, "in_b": in_b, "out_w": out_w, "out_b": out_b}
+
+
+def _prepare_prior(p: Dict[str, np.ndarray], cond: Dict[str, np.ndarray], cfg: Dict[str, Any]) -> Dict[str, Any]:
+    d, L, W, T = cfg["hidden_dim"], cfg["num_layers"], cfg["input_T"], cfg["diffusion_T"]
+    pe = p["temporal_pe.positional_encoding"]
+    embed = []
+    for lo, hi, name in POSE_PARTS:
+        w_t, b = _lin(p, f"{name}_emb")
+        embed.append((lo, hi, w_t, (b + pe[:W]).astype(F32)))  # bias and positions added together
+    # Timestep path for every t in 0..T: timestep_emb.2(GELU(timestep_emb.0(pe[t]))).
+    w0, b0 = _lin(p, "timestep_emb.0")
+    w2, b2 = _lin(p, "timestep_emb.2")
+    h = pe[: T + 1] @ w0 + b0
+    t_emb = _gelu(np.ascontiguousarray(h, F32), RowSplitter(1)) @ w2 + b2  # [T+1, d]
+    layers = []
+    for l in range(L):
+        pre = f"decoder_layers.{l}"
+        attn = _prepare_mha(p, f"{pre}.self_attn", f"{pre}.norm1", cfg["transformer_n_heads"])
+        tmp_w, tmp_b = _lin(p, f"{pre}.linear_tmp")
+        # out_proj bias + linear_tmp(t_emb[t]): one [d] vector per t added after self-attention
+        step_bias = (t_emb @ tmp_w + tmp_b + attn["out_b"]).astype(F32)  # [T+1, d]
+        w1, b1 = _fold_norm(p, f"{pre}.norm3", *_lin(p, f"{pre}.linear1"))
+        w2l, b2l = _lin(p, f"{pre}.linear2")
+        ca = f"{pre}.cross_attn"
+        dk = d // bundle.CROSS_HEADS
+        # proj_q [8, d, dk] -> one [d, 8 dk] matrix; columns of head i are i*dk..(i+1)*dk
+        q_w = np.ascontiguousarray(cond[f"{ca}.proj_q"].transpose(1, 0, 2).reshape(d, d))
+        q_b = cond[f"{ca}.bias_q"].reshape(d)
+        q_w, q_b = _fold_norm(cond, f"{pre}.norm", q_w, q_b)
+        q_w *= F32(1.0 / np.sqrt(dk))
+        q_b *= F32(1.0 / np.sqrt(dk))
+        layers.append({
+            "attn": attn, "step_bias": step_bias, "w1": w1, "b1": b1, "w2": w2l, "b2": b2l,
+            "q_w": q_w, "q_b": q_b, "o_w": np.ascontiguousarray(cond[f"{ca}.output_proj.weight"].T),
+        })
+    out = [(lo, hi, *_lin(p, f"out_proj_{name}")) for lo, hi, name in POSE_PARTS]
+    return {"embed": embed, "layers": layers, "out": out, "W": W, "T": T, "d": d}
+
+
+def _prepare_cond(p: Dict[str, np.ndarray], cfg: Dict[str, Any]) -> Dict[str, Any]:
+    d = cfg["hidden_dim"]
+    mlps = []
+    for (name, _), sl in zip(bundle.CONDITION_COMPONENTS, CONDITION_SLICES):
+        mlps.append((sl, [_lin(p, f"condition_emb_{name}.{i}") for i in (0, 2, 4)]))
+    kv = []
+    for l in range(cfg["num_layers"]):
+        ca = f"decoder_layers.{l}.cross_attn"
+        kv.append((p[f"{ca}.proj_k"], p[f"{ca}.bias_k"], p[f"{ca}.proj_v"], p[f"{ca}.bias_v"]))
+    return {"mlps": mlps, "pe": p["temporal_pe.positional_encoding"], "kv": kv, "d": d}
+
+
+def _prepare_trans(p: Dict[str, np.ndarray], cfg: Dict[str, Any]) -> Dict[str, Any]:
+    pre = "encoder.layers.0"
+    attn = _prepare_mha(p, f"{pre}.self_attn", None, cfg["transformer_n_heads"])
+    return {
+        "emb0": _lin(p, "input_emb.0"), "emb2": _lin(p, "input_emb.2"),
+        "pe": p["temporal_pe.positional_encoding"], "attn": attn,
+        "w1": _lin(p, f"{pre}.linear1"), "w2": _lin(p, f"{pre}.linear2"),
+        "norm1": (p[f"{pre}.norm1.weight"], p[f"{pre}.norm1.bias"]),
+        "norm2": (p[f"{pre}.norm2.weight"], p[f"{pre}.norm2.bias"]),
+        "out": _lin(p, "linear"),
+    }
+
+
+class Model:
+    """A loaded Step2Motion model. Thread-compatible: calls may run concurrently on one Model."""
+
+    def __init__(self, manifest: Dict[str, Any], arrays: Dict[str, Dict[str, np.ndarray]],
+                 threads: Optional[int] = None, path: Optional[Path] = None) -> None:
+        self.manifest = manifest
+        self.config: Dict[str, Any] = manifest["config"]
+        self.normalizer = Normalizer.from_manifest(manifest["normalizer"])
+        self.params = arrays  # the authors' names, float32, untouched
+        self.path = path
+        self.split = RowSplitter(threads)
+        self._prior = _prepare_prior(arrays["model_prior"], arrays["model"], self.config)
+        self._cond = _prepare_cond(arrays["model"], self.config)
+        self._trans = _prepare_trans(arrays["model_trans"], self.config)
+
+    @property
+    def window(self) -> int:
+        return int(self.config["input_T"])
+
+    @property
+    def diffusion_steps(self) -> int:
+        return int(self.config["diffusion_T"])
+
+    def parameter_counts(self) -> Dict[str, int]:
+        return {net: int(sum(v.size for v in a.values())) for net, a in self.params.items()}
+
+    # ---- conditioning: once per window --------------------------------------------------
+    def condition(self, c_norm: np.ndarray) -> Condition:
+        """Insole embeddings and cross-attention keys/values.  c_norm [B, W, 50] normalized."""
+        c = self._check_insole(c_norm)
+        P = self._cond
+        B, W, _ = c.shape
+        emb = np.empty((B, 8, W, P["d"]), F32)
+        for i, (sl, ((w0, b0), (w2, b2), (w4, b4))) in enumerate(P["mlps"]):
+            h = _gelu(c[:, :, sl] @ w0 + b0, self.split)  # [B, W, n_i] -> [B, W, d]
+            h = _gelu(h @ w2 + b2, self.split)
+            emb[:, i] = h @ w4 + b4 + P["pe"][:W]  # c_mask = 1 at inference
+        keys, values = [], []
+        for proj_k, bias_k, proj_v, bias_v in P["kv"]:
+            k = np.matmul(emb, proj_k[None]) + bias_k  # [B, 8, W, d] @ [1, 8, d, dk] -> [B, 8, W, dk]
+            keys.append(np.ascontiguousarray(k.transpose(0, 1, 3, 2)))
+            values.append(np.matmul(emb, proj_v[None]) + bias_v)
+        return Condition(emb, tuple(keys), tuple(values))
+
+    # ---- the denoiser: once per diffusion step ------------------------------------------
+    def denoise(self, x_t: np.ndarray, t: "int | np.ndarray", cond: Optional[Condition],
+                uncond_rows: int = 0) -> np.ndarray:
+        """Predicted x0 [B, W, 63] from x_t [B, W, 63] at integer step(s) t in 1..T.
+
+        cond=None runs the unconditioned network (no cross-attention at all). With
+        `uncond_rows` = U > 0, the last U rows of x_t run unconditioned and the first B - U with
+        `cond` (of batch B - U): the guided sampler's two passes as one batched call.
+        """
+        x = np.asarray(x_t, F32)
+        P = self._prior
+        if x.ndim != 3 or x.shape[1:] != (P["W"], 63):
+            raise S2MError(f"denoise: x_t has shape {x.shape}, [B, {P['W']}, 63] expected")
+        B, W, _ = x.shape
+        tt = np.broadcast_to(np.asarray(t, np.int64), (B,))
+        if tt.min() < 1 or tt.max() > P["T"]:
+            raise S2MError(f"denoise: t must be in 1..{P['T']}, got {t}")
+        n_cond = 0 if cond is None else B - uncond_rows
+        if cond is not None and cond.batch != n_cond:
+            raise S2MError(f"denoise: condition has batch {cond.batch}, x_t rows to condition {n_cond}")
+        d = P["d"]
+        h = np.empty((B, 3, W, d), F32)
+        for i, (lo, hi, w_t, bias_pe) in enumerate(P["embed"]):
+            np.matmul(x[:, :, lo:hi], w_t, out=h[:, i])  # [B, W, k] -> [B, W, d]
+            h[:, i] += bias_pe
+        h = h.reshape(B, 3 * W, d)
+        for l, layer in enumerate(P["layers"]):
+            h += _mha(layer["attn"], _standardize(h, self.split), self.split)
+            h += layer["step_bias"][tt][:, None, :]  # out_proj bias + linear_tmp(t_emb)
+            if n_cond:
+                h[:n_cond] += self._control(layer, l, h[:n_cond], cond)  # type: ignore[arg-type]
+            u = _standardize(h, self.split).reshape(B * 3 * W, d) @ layer["w1"] + layer["b1"]
+            h += (_gelu(u, self.split) @ layer["w2"] + layer["b2"]).reshape(B, 3 * W, d)
+        h = h.reshape(B, 3, W, d)
+        out = np.empty((B, W, 63), F32)
+        for i, (lo, hi, w_t, b) in enumerate(P["out"]):
+            np.matmul(h[:, i], w_t, out=out[:, :, lo:hi])
+            out[:, :, lo:hi] += b
+        return out
+
+    def _control(self, layer: Dict[str, Any], l: int, h: np.ndarray, cond: Condition) -> np.ndarray:
+        """Cross-attention to the insole embeddings; head i sees component i only.  [B, N, d] -> [B, N, d]."""
+        B, N, d = h.shape
+        dk = d // bundle.CROSS_HEADS
+        q = _standardize(h, self.split).reshape(B * N, d) @ layer["q_w"] + layer["q_b"]
+        q = q.reshape(B, N, bundle.CROSS_HEADS, dk).transpose(0, 2, 1, 3)  # [B, 8, N, dk]
+        o = _attend(q, cond.keys_t[l], cond.values[l], self.split)  # [B, 8, N, dk]
+        return (o.transpose(0, 2, 1, 3).reshape(B * N, d) @ layer["o_w"]).reshape(B, N, d)
+
+    # ---- the displacement predictor: once per window ------------------------------------
+    def displacement(self, c_norm: np.ndarray) -> np.ndarray:
+        """Normalized root displacement [B, W, 3] from c_norm [B, W, 50] (post-norm encoder layer)."""
+        c = self._check_insole(c_norm)
+        P = self._trans
+        B, W, _ = c.shape
+        (w0, b0), (w2, b2) = P["emb0"], P["emb2"]
+        h = _gelu(c[:, :, IMU_FEATURES] @ w0 + b0, self.split) @ w2 + b2 + P["pe"][:W]  # [B, W, d]
+        h = h + _mha(P["attn"], h, self.split) + P["attn"]["out_b"]
+        h = _standardize(h, self.split) * P["norm1"][0] + P["norm1"][1]
+        (w1, b1), (w2f, b2f) = P["w1"], P["w2"]
+        h = h + _gelu(h @ w1 + b1, self.split) @ w2f + b2f
+        h = _standardize(h, self.split) * P["norm2"][0] + P["norm2"][1]
+        w, b = P["out"]
+        return (h @ w + b).astype(F32)
+
+    def _check_insole(self, c_norm: np.ndarray) -> np.ndarray:
+        c = np.asarray(c_norm, F32)
+        W = self.window
+        if c.ndim != 3 or c.shape[1:] != (W, 50):
+            raise S2MError(f"insole window has shape {c.shape}, [B, {W}, 50] expected")
+        return c
+
+
+def load_model(path: "str | Path", threads: Optional[int] = None) -> Model:
+    """Load an `.s2m.npz` bundle written by s2m-convert (validated: format, version, shapes)."""
+    manifest, arrays = bundle.read(path)
+    return Model(manifest, arrays, threads=threads, path=Path(path))
