@@ -144,7 +144,7 @@ def shape_problems(network: str, arrays: Dict[str, np.ndarray], expected: Dict[s
     return problems
 
 
-def write(path: "str | Path", manifest: Dict[str, Any], arrays: Dict[str, Dict[str, np.ndarray]]) -> None:
+def write(path: str | Path, manifest: Dict[str, Any], arrays: Dict[str, Dict[str, np.ndarray]]) -> None:
     """Write a bundle atomically: a crash never leaves a file that looks complete."""
     path = Path(path)
     manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, **manifest}
@@ -162,7 +162,7 @@ def write(path: "str | Path", manifest: Dict[str, Any], arrays: Dict[str, Dict[s
         raise
 
 
-def read(path: "str | Path") -> Tuple[Dict[str, Any], Dict[str, Dict[str, np.ndarray]]]:
+def read(path: str | Path) -> Tuple[Dict[str, Any], Dict[str, Dict[str, np.ndarray]]]:
     """Read and validate a bundle: (manifest, network -> {key: float32 array})."""
     path = Path(path)
     try:

@@ -80,7 +80,7 @@ def softmax_rows_(s: np.ndarray) -> np.ndarray:
 class RowSplitter:
     """Runs an in-place kernel over row blocks of arrays in parallel threads."""
 
-    def __init__(self, threads: "int | None" = None, min_rows: int = 64) -> None:
+    def __init__(self, threads: int | None = None, min_rows: int = 64) -> None:
         n = threads if threads is not None else int(os.environ.get("S2M_THREADS", os.cpu_count() or 1))
         self.threads = max(1, n)
         self.min_rows = min_rows

@@ -36,16 +36,16 @@ class Condition:
     """Everything about one batch of insole windows that does not change across diffusion steps."""
 
     embeddings: np.ndarray  # [B, 8, W, d]: the eight insole embeddings C_i
-    keys_t: Tuple[np.ndarray, ...]  # per layer [B, 8, dk, W]: K_i transposed, ready for Q K^T
+    keys: Tuple[np.ndarray, ...]  # per layer [B, 8, W, dk]
     values: Tuple[np.ndarray, ...]  # per layer [B, 8, W, dk]
 
     @property
     def batch(self) -> int:
         return self.embeddings.shape[0]
 
-    def take(self, rows: np.ndarray) -> "Condition":
+    def take(self, rows: np.ndarray) -> Condition:
         """The condition of a subset (or repetition) of the windows."""
-        return Condition(self.embeddings[rows], tuple(k[rows] for k in self.keys_t),
+        return Condition(self.embeddings[rows], tuple(k[rows] for k in self.keys),
                          tuple(v[rows] for v in self.values))
 
 
@@ -74,9 +74,10 @@ def _standardize(x: np.ndarray, split: RowSplitter) -> np.ndarray:
     return out
 
 
-def _attend(q: np.ndarray, k_t: np.ndarray, v: np.ndarray, split: RowSplitter) -> np.ndarray:
-    """softmax(q k^T) v with the scale already in q.  q [B, h, Nq, e], k_t [B, h, e, Nk], v [B, h, Nk, e]."""
-    s = np.matmul(q, k_t)  # [B, h, Nq, Nk]
+def _attend(q: np.ndarray, k: np.ndarray, v: np.ndarray, split: RowSplitter) -> np.ndarray:
+    """softmax(q k^T) v, the scale already in q.  q [B, h, Nq, e], k [B, h, Nk, e], v [B, h, Nk, e],
+    all C-contiguous (NumPy hands strided batches to a slow non-BLAS loop) -> [B, h, Nq, e]."""
+    s = np.matmul(q, k.swapaxes(-1, -2))  # [B, h, Nq, Nk]; a transposed contiguous k is BLAS-able
     sums = np.empty(s.shape[:-1] + (1,), F32)
 
     def block(rows: np.ndarray, out: np.ndarray) -> None:
@@ -93,11 +94,8 @@ def _mha(p: Dict[str, Any], x: np.ndarray, split: RowSplitter) -> np.ndarray:
     B, N, d = x.shape
     H = p["heads"]
     qkv = x.reshape(B * N, d) @ p["in_w"] + p["in_b"]  # [B N, 3d]
-    qkv = qkv.reshape(B, N, 3, H, d // H)
-    q = qkv[:, :, 0].transpose(0, 2, 1, 3)  # [B, H, N, e]
-    k_t = qkv[:, :, 1].transpose(0, 2, 3, 1)  # [B, H, e, N]
-    v = qkv[:, :, 2].transpose(0, 2, 1, 3)
-    o = _attend(q, k_t, v, split).transpose(0, 2, 1, 3).reshape(B * N, d)  # heads concatenated
+    q, k, v = np.ascontiguousarray(qkv.reshape(B, N, 3, H, d // H).transpose(2, 0, 3, 1, 4))  # [B, H, N, e] each
+    o = _attend(q, k, v, split).transpose(0, 2, 1, 3).reshape(B * N, d)  # heads concatenated
     return (o @ p["out_w"]).reshape(B, N, d)  # out_proj bias is added by the caller
 
 
@@ -215,13 +213,12 @@ class Model:
             emb[:, i] = h @ w4 + b4 + P["pe"][:W]  # c_mask = 1 at inference
         keys, values = [], []
         for proj_k, bias_k, proj_v, bias_v in P["kv"]:
-            k = np.matmul(emb, proj_k[None]) + bias_k  # [B, 8, W, d] @ [1, 8, d, dk] -> [B, 8, W, dk]
-            keys.append(np.ascontiguousarray(k.transpose(0, 1, 3, 2)))
+            keys.append(np.matmul(emb, proj_k[None]) + bias_k)  # [B, 8, W, d] @ [1, 8, d, dk] -> [B, 8, W, dk]
             values.append(np.matmul(emb, proj_v[None]) + bias_v)
         return Condition(emb, tuple(keys), tuple(values))
 
     # ---- the denoiser: once per diffusion step ------------------------------------------
-    def denoise(self, x_t: np.ndarray, t: "int | np.ndarray", cond: Optional[Condition],
+    def denoise(self, x_t: np.ndarray, t: int | np.ndarray, cond: Optional[Condition],
                 uncond_rows: int = 0) -> np.ndarray:
         """Predicted x0 [B, W, 63] from x_t [B, W, 63] at integer step(s) t in 1..T.
 
@@ -265,8 +262,8 @@ class Model:
         B, N, d = h.shape
         dk = d // bundle.CROSS_HEADS
         q = _standardize(h, self.split).reshape(B * N, d) @ layer["q_w"] + layer["q_b"]
-        q = q.reshape(B, N, bundle.CROSS_HEADS, dk).transpose(0, 2, 1, 3)  # [B, 8, N, dk]
-        o = _attend(q, cond.keys_t[l], cond.values[l], self.split)  # [B, 8, N, dk]
+        q = np.ascontiguousarray(q.reshape(B, N, bundle.CROSS_HEADS, dk).transpose(0, 2, 1, 3))  # [B, 8, N, dk]
+        o = _attend(q, cond.keys[l], cond.values[l], self.split)  # [B, 8, N, dk]
         return (o.transpose(0, 2, 1, 3).reshape(B * N, d) @ layer["o_w"]).reshape(B, N, d)
 
     # ---- the displacement predictor: once per window ------------------------------------
@@ -293,7 +290,7 @@ class Model:
         return c
 
 
-def load_model(path: "str | Path", threads: Optional[int] = None) -> Model:
+def load_model(path: str | Path, threads: Optional[int] = None) -> Model:
     """Load an `.s2m.npz` bundle written by s2m-convert (validated: format, version, shapes)."""
     manifest, arrays = bundle.read(path)
     return Model(manifest, arrays, threads=threads, path=Path(path))

@@ -18,7 +18,7 @@ class Normalizer:
     insoles_std: np.ndarray  # [50]
 
     @classmethod
-    def from_manifest(cls, m: Dict[str, Any]) -> "Normalizer":
+    def from_manifest(cls, m: Dict[str, Any]) -> Normalizer:
         arr = {k: np.asarray(m[k], F32) for k in ("poses_mean", "poses_std", "insoles_mean", "insoles_std")}
         return cls(id=int(m["id"]), **arr)
 

@@ -105,7 +105,8 @@ class ModelDims:
             raise WeightsError(f"{where}: hidden_dim {dims.d} must be even (sinusoidal table)")
         for key, expected in (("input_dim", INSOLE_DIM), ("output_dim", OUTPUT_DIM)):
             if key in config and config[key] != expected:
-                raise WeightsError(f"{where}: config key {key!r} = {config[key]!r}, this model needs {expected}")
+                raise WeightsError(f"{where}: config key {key!r} = {config[key]!r}, "
+                                   f"this model needs {expected}")
         if config.get("prediction_mode", "x0") != "x0":
             raise WeightsError(f"{where}: prediction_mode {config['prediction_mode']!r} is not supported; "
                                "only 'x0' models exist")
@@ -356,10 +357,14 @@ class RefNormalizer:
 
 
 def authors_normalizer_id(stats: Dict[str, torch.Tensor]) -> int:
-    """The authors' id: Python hash() of the float sum of the six float32 means (REFERENCE §1)."""
-    total = (stats["poses_mean"].mean() + stats["poses_std"].mean() + stats["distances_mean"].mean()
-             + stats["distances_std"].mean() + stats["insoles_mean"].mean() + stats["insoles_std"].mean())
-    return hash(float(total))
+    """The authors' id: Python hash() of the sum of the six means (REFERENCE §1).
+
+    Each mean is a float32 torch reduction turned into a Python float, and the six are summed as
+    Python floats in this order; this reproduces the official fixture's id exactly (summing the
+    float32 tensors first does not).
+    """
+    order = ("poses_mean", "poses_std", "distances_mean", "distances_std", "insoles_mean", "insoles_std")
+    return hash(sum(float(stats[name].to(torch.float32).mean()) for name in order))
 
 
 def load_normalizer(path: Union[str, Path]) -> RefNormalizer:
@@ -446,7 +451,8 @@ def load_model_dir(path: Union[str, Path], *, normalizer: Union[str, Path, None]
         for file_name, net in models.networks().items():
             if int(net.normalizer_id) != models.normalizer.id:
                 raise WeightsError(f"{directory / file_name}: normalizer_id {int(net.normalizer_id)} != "
-                                   f"id {models.normalizer.id} of {normalizer}; use the model's own normalizer")
+                                   f"id {models.normalizer.id} of {normalizer}; "
+                                   "use the model's own normalizer")
     return models
 
 
@@ -675,7 +681,8 @@ class NoiseStream:
 # --------------------------------------------------------------------------------------------
 
 
-def _guided_x0(models: RefModels, x: torch.Tensor, t: int, controls: List[Callable], w: float) -> torch.Tensor:
+def _guided_x0(models: RefModels, x: torch.Tensor, t: int, controls: List[Callable],
+               w: float) -> torch.Tensor:
     steps = torch.full((x.shape[0],), t, dtype=torch.long)
     x0_cond = models.prior(x, steps, controls)
     if w >= 1.0:  # the authors skip the unconditioned pass, so w > 1 acts as 1
@@ -774,7 +781,8 @@ def reconstruct_sequence(models: RefModels, insole_raw: ArrayLike, *, steps: Opt
     if raw.ndim != 2 or raw.shape[1] != INSOLE_DIM:
         raise WeightsError(f"insole data has shape {tuple(raw.shape)}, expected [F, {INSOLE_DIM}]")
     if raw.shape[0] < window:
-        raise WeightsError(f"insole data has {raw.shape[0]} frames, the authors' loop needs at least W={window}")
+        raise WeightsError(f"insole data has {raw.shape[0]} frames; the authors' loop needs "
+                           f"at least W={window}")
     if window % 2:
         raise WeightsError(f"input_T={window} is odd; the authors' half-window inpainting needs an even W")
     half = window // 2

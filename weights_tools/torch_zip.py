@@ -8,6 +8,7 @@ refuses the whole file before anything it names is called.
 """
 from __future__ import annotations
 
+import _compat_pickle
 import collections
 import io
 import pickle
@@ -96,6 +97,9 @@ class _RestrictedUnpickler(pickle.Unpickler):
         self._storages: Dict[str, _Storage] = {}
 
     def find_class(self, module: str, name: str) -> Any:
+        # protocol-2 pickles spell Python 3 names the Python 2 way (__builtin__.eval): report the real one
+        module, name = _compat_pickle.NAME_MAPPING.get((module, name), (module, name))
+        module = _compat_pickle.IMPORT_MAPPING.get(module, module)
         try:
             return _ALLOWED[(module, name)]
         except KeyError:

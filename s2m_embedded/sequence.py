@@ -1,0 +1,287 @@
+"""Whole-sequence reconstruction: insole frames [F, 50] -> poses [F, 22, 3] (REFERENCE §5).
+
+Windows of W frames overlap by half = W/2. Window i's first half is inpainted, at every noise
+level t, with window i-1's second half at that same level; the first window contributes all W
+frames, every later window its last half.
+
+The clip end. When F - W is not a multiple of half, the authors shift the last window to
+[F - W, F) but still inpaint and emit it as if it were a regular one, so their output is longer
+than the input and its tail misaligned. Here the shifted last window is inpainted on its whole
+real overlap with the previous window (ov = W - r frames, r the frames not yet emitted) and
+emits exactly those r frames: always exactly F frames, aligned. Where F - W is a multiple of
+half this is the authors' loop exactly. F < W is refused (no padding policy guesses motion).
+
+Offline, all windows advance together: at level t, window i's inpainted part is window i-1's
+x_t, so B windows are one batched network call per step (chunks of `batch` windows bound the
+memory; the previous chunk's last window carries its trajectory to the next). `Reconstructor`
+runs the same windows one at a time as frames arrive.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .errors import S2MError
+from .model import Condition, Model
+from .noise import NoiseSource, RecordedNoise, SeededNoise
+from .scheduler import make_scheduler
+
+F32 = np.float32
+FPS = 30.0
+VERTICAL_TH = 5.0  # normalized |d_y| below this is set to 0 with vertical_th (authors' option)
+
+
+@dataclass
+class Motion:
+    """Reconstructed poses. Frames `start`..`start + len - 1` of the session."""
+
+    global_joints: np.ndarray  # [F, 22, 3] metres, Y up; joint 0 is the root
+    root: np.ndarray  # [F, 3] root position: cumulative sum of displacements from the origin
+    relative_joints: np.ndarray  # [F, 21, 3] joints 1..21 relative to the root, world orientation
+    poses_normalized: np.ndarray  # [F, 66] model units: displacement [0:3], joints [3:66]
+    fps: float = FPS
+    start: int = 0
+    info: Dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.root)
+
+    @staticmethod
+    def concat(parts: Sequence[Motion]) -> Motion:
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            raise S2MError("no frames to concatenate")
+        return Motion(*(np.concatenate([getattr(p, k) for p in parts]) for k in
+                        ("global_joints", "root", "relative_joints", "poses_normalized")),
+                      fps=parts[0].fps, start=parts[0].start)
+
+
+@dataclass(frozen=True)
+class WindowPlan:
+    """One window: its first frame, how many leading frames are inpainted from the previous
+    window's last `overlap` frames, and which of its frames it contributes to the output."""
+
+    index: int
+    start: int
+    overlap: int
+
+    @property
+    def emit_from(self) -> int:
+        return self.overlap
+
+
+def plan_windows(F: int, W: int) -> List[WindowPlan]:
+    """The windows covering F frames (F >= W), in order."""
+    if F < W:
+        raise S2MError(
+            f"insole sequence has {F} frames; the model needs at least one window of {W} frames "
+            f"({W / FPS:.2f} s at 30 Hz): record longer"
+        )
+    half = W // 2
+    plans = [WindowPlan(0, 0, 0)]
+    end = W
+    while end < F:
+        if end + half <= F:
+            plans.append(WindowPlan(len(plans), end - half, half))
+            end += half
+        else:  # the last window, aligned to the clip end, overlapping the previous by W - r
+            r = F - end
+            plans.append(WindowPlan(len(plans), F - W, W - r))
+            end = F
+    return plans
+
+
+class _Sampler:
+    """Runs the diffusion chain of a batch of consecutive windows, inpainting as it goes."""
+
+    def __init__(self, model: Model, steps: Optional[int], sampler: str, w: float,
+                 noise: NoiseSource) -> None:
+        self.model, self.w, self.noise = model, float(w), noise
+        self.sched = make_scheduler(sampler, model.diffusion_steps, steps)
+        self.steps = len(self.sched.timesteps)
+
+    def run(self, plans: Sequence[WindowPlan], c_norm: np.ndarray,
+            carry: Optional[np.ndarray]) -> Tuple[np.ndarray, np.ndarray]:
+        """x0 [B, W, 63] of the windows, and the last window's trajectory [S, W, 63] (its x at
+        every level, after inpainting) that the next window inpaints from."""
+        B, W = len(plans), self.model.window
+        cond = self.model.condition(c_norm)
+        guided = self.w < 1.0
+        x = np.stack([self.noise(p.index, 0) for p in plans]).astype(F32)
+        traj = np.empty((self.steps, W, 63), F32)
+        regular = [b for b, p in enumerate(plans) if b > 0 and p.overlap == W // 2]
+        for k, t in enumerate(self.sched.timesteps):
+            self._inpaint(x, plans, regular, carry, k)
+            traj[k] = x[-1]
+            x0 = self._predict(x, int(t), cond, guided)
+            z = np.stack([self.noise(p.index, k + 1) for p in plans])
+            x = self.sched.step(x0, int(t), x, z)
+        return x, traj
+
+    @staticmethod
+    def _inpaint(x: np.ndarray, plans: Sequence[WindowPlan], regular: List[int],
+                 carry: Optional[np.ndarray], k: int) -> None:
+        W = x.shape[1]
+        half = W // 2
+        if regular:  # reads only second halves, which are never written: safe in one go
+            idx = np.asarray(regular)
+            x[idx, :half] = x[idx - 1, half:]
+        for b, p in enumerate(plans):  # the first window of the chunk and the clip-end window
+            if p.overlap and b not in regular:
+                src = x[b - 1] if b > 0 else carry[k]  # type: ignore[index]
+                x[b, : p.overlap] = src[W - p.overlap:]
+
+    def _predict(self, x: np.ndarray, t: int, cond: Condition, guided: bool) -> np.ndarray:
+        if not guided:
+            return self.model.denoise(x, t, cond)
+        B = x.shape[0]
+        both = self.model.denoise(np.concatenate([x, x]), t, cond, uncond_rows=B)  # one batched call
+        cond_pred, uncond = both[:B], both[B:]
+        return uncond + F32(self.w) * (cond_pred - uncond)
+
+
+def _make_noise(model: Model, seed: int, noise: Optional[NoiseSource]) -> NoiseSource:
+    return noise if noise is not None else SeededNoise(seed, (model.window, 63))
+
+
+def _to_motion(model: Model, disp: np.ndarray, x0: np.ndarray, root0: np.ndarray, start: int,
+               vertical_th: bool) -> Motion:
+    """Normalized displacement [n, 3] + pose [n, 63] -> Motion, root continuing from root0."""
+    norm = np.concatenate([disp, x0], axis=1).astype(F32)
+    if vertical_th:
+        small = np.abs(norm[:, 1]) < VERTICAL_TH
+        norm[small, 1] = 0.0
+    poses = model.normalizer.denormalize_poses(norm)
+    root = (root0 + np.cumsum(poses[:, :3].astype(np.float64), axis=0)).astype(F32)
+    rel = poses[:, 3:].reshape(-1, 21, 3)
+    joints = np.concatenate([root[:, None], root[:, None] + rel], axis=1)
+    return Motion(joints, root, rel, norm, start=start)
+
+
+def _check_insole(insole_raw: np.ndarray, where: str = "insole") -> np.ndarray:
+    a = np.asarray(insole_raw, F32)
+    if a.ndim != 2 or a.shape[1] != 50:
+        raise S2MError(f"{where} has shape {a.shape}, [F, 50] feature frames expected (REFERENCE §1)")
+    bad = ~np.isfinite(a)
+    if bad.any():
+        f, c = np.argwhere(bad)[0]
+        raise S2MError(f"{where} frame {f} feature {c} is not finite; fill or drop gaps before reconstructing")
+    return a
+
+
+def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = None, sampler: str = "ddpm",
+                w: float = 1.0, seed: int = 0, noise: Optional[NoiseSource] = None,
+                vertical_th: bool = False, batch: int = 8) -> Motion:
+    """Reconstruct a whole recorded sequence: insole_raw [F, 50] dataset units -> exactly F poses."""
+    raw = _check_insole(insole_raw)
+    W = model.window
+    plans = plan_windows(len(raw), W)
+    c_norm = model.normalizer.normalize_insole(raw)
+    windows = np.stack([c_norm[p.start: p.start + W] for p in plans])  # [n_windows, W, 50]
+    core = _Sampler(model, steps, sampler, w, _make_noise(model, seed, noise))
+    x0s, carry = [], None
+    for i in range(0, len(plans), max(1, batch)):
+        x0, carry = core.run(plans[i: i + batch], windows[i: i + batch], carry)
+        x0s.append(x0)
+    x0_all = np.concatenate(x0s)
+    disp_all = np.concatenate([model.displacement(windows[i: i + batch]) for i in range(0, len(plans), batch)])
+    disp = np.concatenate([disp_all[p.index, p.emit_from:] for p in plans])
+    pose = np.concatenate([x0_all[p.index, p.emit_from:] for p in plans])
+    motion = _to_motion(model, disp, pose, np.zeros(3, F32), 0, vertical_th)
+    motion.info = {"frames": len(raw), "windows": len(plans), "steps": core.steps, "sampler": sampler, "w": w}
+    return motion
+
+
+class Reconstructor:
+    """Streaming reconstruction: `push(frames)` as insole frames arrive, `flush()` at the end.
+
+    Gives the same poses as `reconstruct` on the same input and noise: a window runs as soon as
+    its W frames are in; `flush` runs the clip-end window for the frames left over.
+    """
+
+    def __init__(self, model: Model, *, steps: Optional[int] = None, sampler: str = "ddpm", w: float = 1.0,
+                 seed: int = 0, noise: Optional[NoiseSource] = None, vertical_th: bool = False) -> None:
+        self.model = model
+        self.vertical_th = vertical_th
+        self._core = _Sampler(model, steps, sampler, w, _make_noise(model, seed, noise))
+        self._buf = np.empty((0, 50), F32)  # the frames of the window being filled, and beyond
+        self._buf_start = 0  # session frame index of _buf[0]
+        self._received = 0
+        self._emitted = 0
+        self._windows = 0
+        self._carry: Optional[np.ndarray] = None
+        self._root = np.zeros(3, F32)
+        self._closed = False
+
+    @property
+    def steps(self) -> int:
+        return self._core.steps
+
+    @property
+    def frames_received(self) -> int:
+        return self._received
+
+    @property
+    def frames_emitted(self) -> int:
+        return self._emitted
+
+    def push(self, frames: np.ndarray) -> Motion:
+        """Add raw insole frames [n, 50]; returns the pose frames finished by them (maybe none)."""
+        if self._closed:
+            raise S2MError("push after flush: start a new Reconstructor for a new session")
+        new = _check_insole(np.atleast_2d(frames), f"frames {self._received}..")
+        self._buf = np.concatenate([self._buf, new])
+        self._received += len(new)
+        W, half = self.model.window, self.model.window // 2
+        out = []
+        while True:
+            start = 0 if self._windows == 0 else self._emitted - half
+            if self._received < start + W:
+                break
+            overlap = 0 if self._windows == 0 else half
+            out.append(self._run(WindowPlan(self._windows, start, overlap)))
+        return self._join(out)
+
+    def flush(self) -> Motion:
+        """End of the session: reconstruct the frames not yet covered by a full window."""
+        self._closed = True
+        W = self.model.window
+        if self._received < W:
+            raise S2MError(f"session ended after {self._received} frames; at least {W} are needed for one window")
+        r = self._received - self._emitted
+        if r == 0:
+            return self._join([])
+        return self._join([self._run(WindowPlan(self._windows, self._received - W, W - r))])
+
+    def _run(self, plan: WindowPlan) -> Motion:
+        W = self.model.window
+        lo = plan.start - self._buf_start
+        raw = self._buf[lo: lo + W]
+        c = self.model.normalizer.normalize_insole(raw)[None]
+        x0, self._carry = self._core.run([plan], c, self._carry)
+        disp = self.model.displacement(c)
+        if isinstance(self._core.noise, SeededNoise):
+            self._core.noise.forget(plan.index)
+        m = _to_motion(self.model, disp[0, plan.emit_from:], x0[0, plan.emit_from:], self._root,
+                       self._emitted, self.vertical_th)
+        self._root = m.root[-1].copy()
+        self._emitted += len(m)
+        self._windows += 1
+        # keep only what the next window can need: the last W frames before the next start
+        keep_from = max(0, self._emitted - W)
+        self._buf = self._buf[keep_from - self._buf_start:]
+        self._buf_start = keep_from
+        return m
+
+    def _join(self, parts: List[Motion]) -> Motion:
+        if parts:
+            return Motion.concat(parts)
+        e = np.empty
+        return Motion(e((0, 22, 3), F32), e((0, 3), F32), e((0, 21, 3), F32), e((0, 66), F32), start=self._emitted)
+
+
+def recorded_noise(draws: np.ndarray, steps: int) -> RecordedNoise:
+    """Convenience: replay draws recorded in the authors' order (e.g. golden.npz `noise`)."""
+    return RecordedNoise(draws, steps)
