@@ -349,7 +349,7 @@ def gait_params(c: Controls, body: Body) -> GaitParams:
         theta_off=-np.radians(mix(30.0 + 10.0 * walk_v, np.full_like(v, 45.0), np.full_like(v, 10.0))),
         heel_roll=stride * mix(np.full_like(v, 0.09), np.full_like(v, 0.04), np.full_like(v, 0.03)),
         heel_rise=stride * mix(np.full_like(v, 0.26), np.full_like(v, 0.2), np.full_like(v, 0.15)),
-        clearance=size * mix(0.04 + 0.03 * walk_v, np.full_like(v, 0.11), np.full_like(v, 0.04)),
+        clearance=size * mix(0.02 + 0.015 * walk_v, np.full_like(v, 0.08), np.full_like(v, 0.03)),
         load_ramp=stride * mix(np.full_like(v, 0.11), np.full_like(v, 0.02), np.full_like(v, 0.1)),
     )
 
@@ -468,16 +468,26 @@ class FootTrack:
     roll: np.ndarray  # [T] 0 heel strike .. 0.2 flat .. 0.5 heel off .. 1 toe-off; 0 in swing
 
 
-def _pivot_ankle(flat_ankle: np.ndarray, yaw: np.ndarray, theta: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+def foot_rotation(yaw: np.ndarray, theta: np.ndarray, sign: float) -> np.ndarray:
+    """[N] yaw, pitch (toe up > 0) -> [N, 3, 3] foot frame -> world.
+
+    Pointing the toes down also inverts the foot (its outer edge, +X on the left foot, drops),
+    as the subtalar joint couples the two; sign is +1 for the left foot, -1 for the right.
+    """
+    inversion = -0.25 * np.minimum(theta, 0.0)
+    return rot_y(yaw) @ rot_x(-theta) @ rot_z(-sign * inversion)
+
+
+def _pivot_ankle(flat_ankle: np.ndarray, yaw: np.ndarray, theta: np.ndarray, pivot: np.ndarray,
+                 sign: float) -> np.ndarray:
     """Ankle of a foot pitched by theta (toe up > 0) about a floor point fixed at its flat place."""
     # pivot: [N, 3] foot-frame point relative to the ankle; [N] angles -> [N, 3]
-    ry = rot_y(yaw)
-    pivot_world = flat_ankle + _apply(ry, pivot)
-    return pivot_world - _apply(ry @ rot_x(-theta), pivot)
+    pivot_world = flat_ankle + _apply(rot_y(yaw), pivot)
+    return pivot_world - _apply(foot_rotation(yaw, theta, sign), pivot)
 
 
-def foot_track(steps: Steps, t: np.ndarray, body: Body) -> FootTrack:
-    """Evaluate stance rolls and swing arcs of one foot at the grid times."""
+def foot_track(steps: Steps, t: np.ndarray, body: Body, sign: float) -> FootTrack:
+    """Evaluate stance rolls and swing arcs of one foot (sign +1 left, -1 right) at the grid times."""
     pts = body.foot_points()
     heel, ball = pts["heel"], pts["ball"]
     centre_z = 0.5 * (heel[2] + ball[2])
@@ -500,10 +510,10 @@ def foot_track(steps: Steps, t: np.ndarray, body: Body) -> FootTrack:
     th0, th1 = theta_end[j - 1], steps.theta_strike[j]
     rate0 = 2 * th0 / rise_out[j - 1]  # pitch rate leaving the ground
     rate1 = -2 * th1 / roll_in[j]  # pitch rate just after heel strike
-    p0 = _pivot_ankle(flat[j - 1], steps.yaw[j - 1], th0, balls)
-    v0 = (p0 - _pivot_ankle(flat[j - 1], steps.yaw[j - 1], th0 - eps, balls)) / eps * rate0[:, None]
-    p1 = _pivot_ankle(flat[j], steps.yaw[j], th1, heels)
-    v1 = (_pivot_ankle(flat[j], steps.yaw[j], th1 + eps, heels) - p1) / eps * rate1[:, None]
+    p0 = _pivot_ankle(flat[j - 1], steps.yaw[j - 1], th0, balls, sign)
+    v0 = (p0 - _pivot_ankle(flat[j - 1], steps.yaw[j - 1], th0 - eps, balls, sign)) / eps * rate0[:, None]
+    p1 = _pivot_ankle(flat[j], steps.yaw[j], th1, heels, sign)
+    v1 = (_pivot_ankle(flat[j], steps.yaw[j], th1 + eps, heels, sign) - p1) / eps * rate1[:, None]
 
     k = np.searchsorted(steps.strike, t, side="right") - 1  # last strike at or before t
     k = np.clip(k, 0, k_all - 2)
@@ -517,7 +527,7 @@ def foot_track(steps: Steps, t: np.ndarray, body: Body) -> FootTrack:
     theta_st = np.where(heel_phase, steps.theta_strike[k] * (1 - t_in / r_in) ** 2, 0.0)
     theta_st = np.where(rise_phase, theta_end[k] * (1 - t_left / r_out) ** 2, theta_st)
     pivot = np.where(heel_phase[:, None], heel, ball)
-    ankle_st = _pivot_ankle(flat[k], steps.yaw[k], theta_st, pivot)
+    ankle_st = _pivot_ankle(flat[k], steps.yaw[k], theta_st, pivot, sign)
     flat0, flat1 = steps.strike[k] + r_in, steps.toe_off[k + 1] - r_out
     flat_len = np.maximum(flat1 - flat0, 1e-6)
     settle = np.minimum(0.1, flat_len)
@@ -539,12 +549,13 @@ def foot_track(steps: Steps, t: np.ndarray, body: Body) -> FootTrack:
     # Landing with a reduced pitch rate: the foot slaps down after contact, not before.
     theta_sw = _hermite(th0[jn], rate0[jn] * sw_len, th1[jn], 0.3 * rate1[jn] * sw_len, s)
     yaw0, yaw1 = steps.yaw[k], steps.yaw[k + 1]
-    yaw_sw = yaw0 + np.angle(np.exp(1j * (yaw1 - yaw0))) * _smoothstep(s)
+    # The swinging foot turns its toes out a little on the way (zero rate at both ends).
+    yaw_sw = yaw0 + np.angle(np.exp(1j * (yaw1 - yaw0))) * _smoothstep(s) + sign * 0.09 * np.sin(np.pi * s) ** 2
 
     ankle = np.where(in_stance[:, None], ankle_st, ankle_sw)
     theta = np.where(in_stance, theta_st, theta_sw)
     yaw = np.where(in_stance, steps.yaw[k], yaw_sw)
-    rot = rot_y(yaw) @ rot_x(-theta)
+    rot = foot_rotation(yaw, theta, sign)
     return FootTrack(
         ankle=ankle, rot=rot, yaw=yaw, contact=in_stance,
         load=np.where(in_stance, load, 0.0), roll=np.where(in_stance, roll, 0.0),
@@ -604,6 +615,14 @@ def _softmin(values: Sequence[np.ndarray], tau: float) -> np.ndarray:
     return m - tau * np.log(np.exp(-(x - m) / tau).sum(axis=0))
 
 
+def _smooth_below(x: np.ndarray, half_width_s: float) -> np.ndarray:
+    """A smooth curve that never exceeds x: running minimum over +-w, then a 2w Hann average."""
+    w = max(1, int(round(half_width_s * GRID_HZ)))
+    padded = np.concatenate([np.full(w, x[0]), x, np.full(w, x[-1])])
+    eroded = np.lib.stride_tricks.sliding_window_view(padded, 2 * w + 1).min(axis=1)
+    return _hann_smooth(eroded, 2 * half_width_s)
+
+
 def _two_bone_ik(hip: np.ndarray, target: np.ndarray, pole: np.ndarray, l1: float, l2: float) -> Tuple[np.ndarray, np.ndarray]:
     """[T, 3] hip, ankle target, pole direction -> knee [T, 3] and the reachable ankle [T, 3]."""
     d_vec = target - hip
@@ -639,7 +658,7 @@ def make_motion(segments: Sequence[Segment], duration_s: float, body: Body, rng:
     c = make_controls(segments, duration_s, heading0=float(rng.uniform(-np.pi, np.pi)))
     g = gait_params(c, body)
     steps = plan_steps(c, g, rng)
-    feet = [foot_track(s, c.t, body) for s in steps]
+    feet = [foot_track(s, c.t, body, sign) for s, sign in zip(steps, (1.0, -1.0))]
     t, n = c.t, len(c.t)
     u, period, stride, in_gait = _step_phase(steps, t)
     v = np.clip(c.speed, 0.0, 3.2)
@@ -672,7 +691,10 @@ def make_motion(segments: Sequence[Segment], duration_s: float, body: Body, rng:
         hip_xz = root + _apply(ry_pelvis, hip_offsets[f])
         d2 = np.sum((hip_xz[:, [0, 2]] - feet[f].ankle[:, [0, 2]]) ** 2, -1)
         caps.append(feet[f].ankle[:, 1] - hip_offsets[f][1] + np.sqrt(np.maximum(reach**2 - d2, (0.3 * reach) ** 2)))
-    height = _softmin([nominal, caps[0], caps[1]], tau=0.006 * size)
+    # Eroding the cap (running minimum) before smoothing keeps the smooth cap below the true one:
+    # the pelvis starts lowering before a long step lands instead of dropping when it does.
+    cap = _smooth_below(np.minimum(caps[0], caps[1]), 0.12)
+    height = _softmin([nominal, cap], tau=0.004 * size)
     root[:, 1] = height
 
     # Ground force from the root's vertical acceleration (the root stands in for the centre of mass).

@@ -95,12 +95,20 @@ class ADS1115:
         return 1.0 / self.data_rate
 
     def check(self) -> None:
-        """Write an idle config and read it back: proves an ADS1115 answers at this address."""
+        """Write an idle config and read it back: proves an ADS1115 answers at this address.
+
+        A plain register file would echo the word; an ADS1115 reports OS = 1 (idle) instead of
+        the 0 written, once any conversion in progress has finished.
+        """
         idle = config_word(0, self.full_scale_v, self.data_rate, start=False)
         self._write(REG_CONFIG, idle)
+        deadline = time.monotonic() + self.conversion_s + self.timeout_s
         back = self._read(REG_CONFIG)
-        if back & ~OS_START != idle:
-            raise BridgeError(f"I2C device at {self.address:#x} is not an ADS1115: config read back "
+        while back & ~OS_START == idle and not back & OS_START and time.monotonic() < deadline:
+            self._sleep(self.conversion_s * 0.1)
+            back = self._read(REG_CONFIG)
+        if back != idle | OS_START:
+            raise BridgeError(f"I2C device at {self.address:#x} is not an ADS1115: config reads "
                               f"{back:#06x} after writing {idle:#06x}; check the address")
 
     def start(self, channel: int) -> None:
@@ -112,12 +120,12 @@ class ADS1115:
         return bool(self._read(REG_CONFIG) & OS_START)
 
     def wait(self, presleep: bool = True) -> None:
-        """Poll OS until the conversion is done (BridgeError after `timeout_s`).
+        """Poll OS until the conversion is done (BridgeError `timeout_s` after its expected end).
 
         `presleep` first sleeps most of a conversion time, which saves bus traffic; pass False
         when the caller already waited (several chips converting in parallel).
         """
-        deadline = time.monotonic() + self.timeout_s
+        deadline = time.monotonic() + self.conversion_s + self.timeout_s
         if presleep:
             self._sleep(self.conversion_s * 0.9)
         while not self.ready():

@@ -150,7 +150,7 @@ def _split_header(path: Path, lines: Sequence[str]) -> Tuple[Dict[str, str], Lis
         if not line.startswith("#"):
             break
         body = line[1:].strip()
-        if body.split("\t", 1)[0].strip().lower() == "time":
+        if re.match(r"time(\t|[,;]|$)", body.lower()):  # a comma or ';' here is reported as such
             return meta, [name.strip() for name in line[1:].split("\t")], i
         key, _, value = body.partition(":")
         if key.strip():

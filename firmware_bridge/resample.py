@@ -331,8 +331,11 @@ class FrameAssembler:
     def _decide(self, h: _SideHistory, time_us: float, final: bool) -> Optional[Tuple[np.ndarray, Flag]]:
         """One side at one frame time, or None when later samples could still change it."""
         missing = (np.full(FEATURES_PER_SIDE, np.nan, np.float32), Flag.MISSING)
+        # A sample of this side may still come at the newest time (the other side went first),
+        # so silence decides MISSING only for frames strictly before the newest sample.
+        settled = final or time_us < self._clock_us
         if not h.t_us:
-            if final or self._clock_us - self._t0_us > self._max_gap_us:
+            if final or (settled and self._clock_us - self._t0_us > self._max_gap_us):
                 return missing
             return None
         after = bisect.bisect_left(h.t_us, time_us)  # b, first sample >= T
@@ -355,7 +358,7 @@ class FrameAssembler:
             return value, flag
         # T is past this side's newest sample: wait, unless the silence is already too long
         waited = self._clock_us - h.t_us[upto]
-        if waited > self._max_gap_us:
+        if settled and waited > self._max_gap_us:
             return missing
         if final:
             return h.values[upto], Flag.FILLED

@@ -248,7 +248,7 @@ def load_samples(recording: Optional[str], synthetic_s: Optional[float], seed: i
 
         if not synthetic_s > 0:
             raise BridgeError(f"--synthetic: duration must be > 0 seconds, got {synthetic_s}")
-        return list(synthetic.walk(duration_s=synthetic_s, seed=seed).samples())
+        return list(synthetic.make_clip(duration_s=synthetic_s, seed=seed).samples())
     if not recording:
         raise BridgeError("simulate: give a RECORDING file (Moticon OpenGo export) or --synthetic SECONDS")
     from .opengo import read_opengo

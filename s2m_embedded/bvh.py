@@ -153,7 +153,12 @@ class _Tokens:
         return np.array([self.number(what) for _ in range(3)])
 
 
-def _parse_hierarchy(tokens: _Tokens):
+# names, parents, offsets [J, 3], channels per joint, End Sites
+_Hierarchy = Tuple[Tuple[str, ...], Tuple[int, ...], np.ndarray, Tuple[Tuple[str, ...], ...],
+                   Dict[int, np.ndarray]]
+
+
+def _parse_hierarchy(tokens: _Tokens) -> _Hierarchy:
     """Joint names, parents, offsets, channels and End Sites, read until the ROOT's closing brace."""
     path = tokens.path
     tokens.expect("HIERARCHY")

@@ -223,10 +223,13 @@ class PoseWriter:
             raise S2MError(
                 f"ring {self.name!r}: capacity {capacity!r} must be an integer in 2..{MAX_CAPACITY}"
             )
-        if not (isinstance(fps, (int, float)) and fps > 0 and np.isfinite(fps)):
+        try:
+            self.fps = float(fps)
+        except (TypeError, ValueError):
+            self.fps = float("nan")
+        if not (self.fps > 0 and np.isfinite(self.fps)):
             raise S2MError(f"ring {self.name!r}: fps {fps!r} must be a positive number")
         self.capacity = int(capacity)
-        self.fps = float(fps)
         self._shm: Optional[shared_memory.SharedMemory] = _create(
             self.name, HEADER_SIZE + self.capacity * RECORD_SIZE
         )

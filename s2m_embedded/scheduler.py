@@ -45,15 +45,16 @@ def alpha_bar_table(T: int) -> np.ndarray:
 def respaced_timesteps(T: int, steps: int) -> np.ndarray:
     """The evenly spaced subset of 1..T a reduced sampler visits, in sampling order.
 
-    round(linspace(1, T, steps)): always starts at T (pure noise) and ends at t = 1; steps = T
-    gives every step, i.e. the authors' chain.
+    t_i = T - floor(i (T - 1) / (S - 1) + 1/2) for i = 0..S-1, in integer arithmetic: starts
+    at T (pure noise), ends at t = 1, strictly decreasing; S = T is the authors' full chain.
+    T = 200, S = 10: 200, 178, 156, 134, 112, 89, 67, 45, 23, 1.
     """
     if not 1 <= steps <= T:
         raise S2MError(f"steps must be in 1..{T} (the model's diffusion_T), got {steps}")
     if steps == 1:
         return np.array([T], np.int64)
-    ts = np.unique(np.round(np.linspace(1, T, steps)).astype(np.int64))
-    return ts[::-1].copy()
+    i = np.arange(steps, dtype=np.int64)
+    return T - (2 * i * (T - 1) + (steps - 1)) // (2 * (steps - 1))
 
 
 class DDPM:

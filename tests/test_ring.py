@@ -29,6 +29,7 @@ from typing import Dict, Iterator, List, Optional, Tuple
 import numpy as np
 import pytest
 
+from s2m_embedded import ring
 from s2m_embedded.errors import S2MError
 from s2m_embedded.ring import PoseReader, PoseWriter
 
@@ -147,6 +148,8 @@ def child_reader(a: argparse.Namespace) -> None:
 
 def child_attach(a: argparse.Namespace) -> None:
     """Attach as a careless reader would (no close) and exit: must neither unlink nor warn."""
+    if a.portable:
+        ring._DEV_SHM = "/nonexistent"  # take the SharedMemory path other systems use
     r = PoseReader(a.name)
     r.read()
     print("attached", flush=True)
@@ -170,6 +173,7 @@ def _child_main(argv: List[str]) -> None:
     r.add_argument("--sleep", type=float, default=0.0)
     at = sub.add_parser("attach")
     at.add_argument("name")
+    at.add_argument("--portable", action="store_true")
     a = p.parse_args(argv)
     {"writer": child_writer, "reader": child_reader, "attach": child_attach}[a.role](a)
 
@@ -254,7 +258,7 @@ def test_million_records_two_readers_no_torn_reads(ring_name: str, children: Lis
     # A: read() lists with CRC checks, as fast as it can. B: arrays, seqlock only (no CRC), and
     # slow on purpose, so the writer laps it while it copies: its losses must still be exact.
     fast = child("reader", ring_name, "--mode", "list")
-    slow = child("reader", ring_name, "--mode", "batch", "--no-crc", "--sleep", 0.002)
+    slow = child("reader", ring_name, "--mode", "batch", "--no-crc", "--sleep", 0.02)
     children.extend([fast, slow])
     assert fast.expect() == "attached" and slow.expect() == "attached"
     t0 = time.perf_counter()
@@ -348,8 +352,7 @@ def _arrays(records: list) -> tuple:
 def test_damaged_record_is_never_returned(ring_name: str) -> None:
     with PoseWriter(ring_name, 8) as w, PoseReader(ring_name) as r:
         _write(w, 0, 5)
-        raw = shared_memory.SharedMemory(name=ring_name)
-        resource_tracker.unregister(raw._name, "shared_memory")
+        raw = shared_memory.SharedMemory(name=ring_name)  # same process as the writer: stays registered
         raw.buf[64 + 2 * 320 + 100] ^= 0x01  # flip one bit in record 2's joints: markers still agree
         records = r.read()
         raw.close()
@@ -424,9 +427,12 @@ def test_stale_ring_is_replaced_but_a_live_one_is_not(ring_name: str, children: 
 def test_other_process_readers_neither_unlink_nor_warn(ring_name: str) -> None:
     with PoseWriter(ring_name, 8) as w:
         _write(w, 0, 3)
-        for _ in range(2):
+        for how in ("--portable", "--portable", "", ""):
             proc = subprocess.run(
-                [sys.executable, str(HERE), "attach", ring_name], capture_output=True, text=True, timeout=30
+                [sys.executable, str(HERE), "attach", ring_name, *how.split()],
+                capture_output=True,
+                text=True,
+                timeout=30,
             )
             assert proc.returncode == 0 and proc.stdout.strip() == "attached", proc.stderr
             assert "leaked" not in proc.stderr and "resource_tracker" not in proc.stderr, proc.stderr
@@ -518,6 +524,7 @@ def test_struct_only_reader_follows_the_document(ring_name: str, children: List[
 
 
 C_READER = r"""
+#define _DEFAULT_SOURCE /* usleep */
 #include <fcntl.h>
 #include <stdatomic.h>
 #include <stdint.h>

@@ -39,20 +39,17 @@ SMALL = dict(hidden_dim=32, num_layers=2, transformer_n_heads=2, transformer_d_f
 
 @pytest.fixture(scope="module")
 def official() -> ref.RefModels:
-    require_torch()
     return ref.load_model_dir(shared_path("fixtures", "official"))
 
 
 @pytest.fixture(scope="module")
 def golden() -> dict:
-    require_torch()
     with np.load(shared_path("fixtures", "official", "golden.npz")) as data:
         return {k: data[k] for k in data.files}
 
 
 @pytest.fixture(scope="module")
 def small_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    require_torch()
     return rm.make_model_dir(tmp_path_factory.mktemp("small") / "model", seed=5, **SMALL)
 
 

@@ -1,0 +1,314 @@
+"""Synthetic insole recordings with ground truth: procedural motion (gait.py) + a sensor model.
+
+`make_clip` returns one person's motion at 100 Hz (device rate) and 30 Hz (model rate) with the
+insole readings it would produce; `make_dataset` cuts many clips into training windows;
+`SyntheticClip.samples()` feeds the simulated serial device.
+
+Sensor model, per foot (facts read off the shared Moticon recordings):
+- 16 pressure cells on a fixed map of the insole outline (positions and areas below were fitted
+  to the recordings' CoP and force columns: force = sum(area * pressure) over the quantised
+  cells, CoP = the area-weighted mean cell position). CoP x runs along the insole, heel -0.5 to
+  toes +0.5, and y across it, medial > 0 on both feet; cells 1-8 are heel/mid-foot, 9-16 fore-foot.
+- The load path rolls heel -> mid-foot -> ball/toes with the stance phase of the motion.
+- Total force = m (g + vertical root acceleration), shared between the feet in contact.
+- IMU frame: x forward along the insole, z up out of the sole, y to the left on the right
+  insole. The left insole reports a mirror image (y to the right: its acceleration y and its
+  angular rate x and z change sign), which is why REFERENCE §1 negates the left local Y before
+  rotating. The insole is pitched toe-down by the shoe's heel drop, so x reads about -0.2 g at rest.
+- Noise: accelerometer 0.01 g white + a per-clip bias, quantised to 1/2048 g; gyro 0.5 deg/s
+  white + a bias up to 1 deg/s, quantised to 0.07 deg/s; pressures quantised to 0.25 N/cm².
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterator, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from . import gait
+from .errors import BridgeError
+from .samples import ACC, COP, FEATURES, FEATURES_PER_SIDE, FORCE, GYRO, PRESSURE, SIDES, Sample
+
+DEVICE_HZ = 100
+MODEL_HZ = 30
+_DECIM_100 = gait.GRID_HZ // DEVICE_HZ  # 3
+_DECIM_30 = gait.GRID_HZ // MODEL_HZ  # 10
+
+# Cell map in insole coordinates (x along, y across, fractions of insole size) and cell areas
+# (cm², size-7 insole, scaled with the wearer's height).
+CELL_X = np.array([-0.40, -0.42, -0.27, -0.29, -0.13, -0.15, 0.08, -0.01,
+                   0.26, 0.24, 0.23, 0.21, 0.17, 0.41, 0.41, 0.36])
+CELL_Y = np.array([0.11, -0.17, 0.09, -0.23, 0.06, -0.27, 0.24, -0.39,
+                   0.27, 0.06, -0.12, -0.29, -0.46, 0.18, -0.08, -0.31])
+CELL_AREA = np.array([12.4, 11.1, 13.4, 13.1, 13.1, 13.0, 18.0, 18.2,
+                      15.7, 12.4, 12.5, 12.7, 10.2, 10.1, 12.5, 6.5])
+# How readily each cell takes load (the medial arch, cell 7, hardly touches the ground; the
+# hallux, cell 14, carries the push-off).
+_CELL_GAIN = np.array([1.0, 1.0, 0.95, 0.95, 0.55, 0.9, 0.08, 0.7,
+                       0.75, 0.85, 1.1, 1.0, 0.85, 1.6, 0.5, 0.6])
+PRESSURE_STEP = 0.25  # N/cm²
+ACC_STEP = 1.0 / 2048  # g
+GYRO_STEP = 0.07  # deg/s
+_ROLL_KNOTS = np.array([0.0, 0.2, 0.5, 0.8, 1.0])  # heel strike, flat, heel off, late push, toe-off
+_COP_X = np.array([-0.36, -0.22, -0.02, 0.22, 0.36])
+_COP_Y = np.array([-0.04, -0.12, -0.16, 0.0, 0.08])
+_SPREAD_X = np.array([0.09, 0.18, 0.28, 0.16, 0.10])
+_SPREAD_Y = 0.25
+_MIRROR = np.array([1.0, -1.0, 1.0])  # the left insole's axes against a right-handed frame
+_IMU_AXES = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # IMU x,y,z in foot axes
+_DATASET_TAG = 0x53324D  # keeps make_dataset's clip seeds apart from plain integer seeds
+
+
+@dataclass
+class SyntheticClip:
+    """One synthetic recording and its ground truth (float32 arrays, L insole before R)."""
+
+    fps: int  # 30, the model rate of joints / poses66 / insole
+    joints: np.ndarray  # [F, 22, 3] global joint positions, m, Y up
+    poses66: np.ndarray  # [F, 66] REFERENCE §1 pose vectors (root displacement + 21 relative joints)
+    insole: np.ndarray  # [F, 50] model input: world-frame, gravity-removed acceleration
+    insole_imu_frame: np.ndarray  # [F, 50] as the device reports (IMU-frame acceleration, 1 g up)
+    joints_100: np.ndarray  # [N, 22, 3]
+    insole_100: np.ndarray  # [N, 50] world-frame acceleration
+    insole_100_imu_frame: np.ndarray  # [N, 50]
+    t_100: np.ndarray  # [N] s
+    t: np.ndarray  # [F] s
+    segments: np.ndarray  # [F] segment label per 30 Hz frame (str)
+    segments_100: np.ndarray  # [N]
+    height: float  # m
+    mass: float  # kg
+    imu_pos_100: np.ndarray  # [N, 2, 3] IMU position, m
+    imu_rot_100: np.ndarray  # [N, 2, 3, 3] IMU orientation (IMU frame -> world) used by the recipe
+    contact_100: np.ndarray  # [N, 2] bool, foot on the ground
+    frame_to_sample: np.ndarray = field(repr=False)  # [F] the 100 Hz sample each 30 Hz frame reads
+    device_hz: int = DEVICE_HZ
+
+    def samples(self) -> Iterator[Sample]:
+        """The device stream: per 100 Hz instant a left then a right Sample (IMU-frame values)."""
+        raw = self.insole_100_imu_frame
+        for n in range(len(self.t_100)):
+            t_us = int(round(float(self.t_100[n]) * 1e6))
+            for s, side in enumerate(SIDES):
+                row = raw[n, s * FEATURES_PER_SIDE : (s + 1) * FEATURES_PER_SIDE]
+                yield Sample(
+                    side=side, seq=n & 0xFFFF, t_us=t_us,
+                    pressure=row[PRESSURE].copy(), acc=row[ACC].copy(), gyro=row[GYRO].copy(),
+                    force=float(row[FORCE]), cop=row[COP].copy(),
+                )
+
+
+# ----------------------------------------------------------------------------- conversions
+
+
+def world_acc_from_imu(acc_imu: np.ndarray, rot: np.ndarray, side: str) -> np.ndarray:
+    """REFERENCE §1 recipe: [..., 3] IMU-frame g -> world frame, gravity removed (g).
+
+    rot [..., 3, 3] maps IMU axes to world; the left insole's Y is negated before rotating.
+    """
+    a = acc_imu * _MIRROR if side == "L" else acc_imu
+    out = np.einsum("...ij,...j->...i", rot, a)
+    out[..., 1] -= 1.0
+    return out
+
+
+def body_rate_from_imu(gyro_imu: np.ndarray, side: str) -> np.ndarray:
+    """[..., 3] reported angular rate -> rate in the right-handed IMU frame of `rot`.
+
+    An angular rate is an axial vector: mirroring the left insole's Y axis flips its x and z.
+    """
+    return gyro_imu * -_MIRROR if side == "L" else gyro_imu
+
+
+def so3_log(rot: np.ndarray) -> np.ndarray:
+    """[..., 3, 3] rotations (angle < pi) -> [..., 3] rotation vectors (rad)."""
+    cos = np.clip((np.trace(rot, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(cos)
+    skew = np.stack([rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0],
+                     rot[..., 1, 0] - rot[..., 0, 1]], -1)
+    sin = np.sin(angle)
+    # angle / (2 sin) -> 1/2 near zero (Taylor), exact otherwise
+    scale = np.where(angle < 1e-6, 0.5 + angle**2 / 12, angle / (2 * np.where(sin == 0, 1, sin)))
+    return skew * scale[..., None]
+
+
+# ----------------------------------------------------------------------------- sensor model
+
+
+def _smooth_noise(rng: np.random.Generator, n: int, width_s: float, hz: int) -> np.ndarray:
+    """Slow zero-mean noise with unit standard deviation ([n])."""
+    width = max(3, int(width_s * hz) | 1)
+    w = np.hanning(width + 2)[1:-1]
+    x = np.convolve(rng.standard_normal(n + width - 1), w / w.sum(), mode="valid")
+    return x / max(x.std(), 1e-12)
+
+
+def cell_pressures(force: np.ndarray, roll: np.ndarray, side_step: np.ndarray, sway: np.ndarray,
+                   area: np.ndarray) -> np.ndarray:
+    """Unquantised cell pressures [N, 16] (N/cm²) for a foot load (N) at a stance roll (0..1)."""
+    x_c = np.interp(roll, _ROLL_KNOTS, _COP_X) * (1 - 0.5 * side_step) + sway[:, 0]
+    y_c = np.interp(roll, _ROLL_KNOTS, _COP_Y) + sway[:, 1]
+    sx = np.interp(roll, _ROLL_KNOTS, _SPREAD_X)
+    k = _CELL_GAIN * np.exp(
+        -0.5 * ((CELL_X - x_c[:, None]) / sx[:, None]) ** 2 - 0.5 * ((CELL_Y - y_c[:, None]) / _SPREAD_Y) ** 2
+    )  # [N, 16]
+    return force[:, None] * k / (k @ area)[:, None]
+
+
+def force_and_cop(pressure: np.ndarray, area: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Quantised cells [N, 16] -> total force [N] (N, whole newtons) and CoP [N, 2] (0 when unloaded)."""
+    weighted = pressure * area
+    total = weighted.sum(-1)
+    cop = np.stack([weighted @ CELL_X, weighted @ CELL_Y], -1) / np.where(total > 0, total, 1.0)[:, None]
+    return np.round(total), np.where(total[:, None] > 0, cop, 0.0)
+
+
+def _quantise(x: np.ndarray, step: float) -> np.ndarray:
+    return np.round(x / step) * step
+
+
+def _sensor_frames(motion: gait.Motion, rng: np.random.Generator, n100: int, noise: bool) -> dict:
+    """Insole readings at the 100 Hz sample times (and one sample either side for derivatives)."""
+    i0 = gait.LEAD_S * gait.GRID_HZ
+    idx = i0 + _DECIM_100 * np.arange(-1, n100 + 1)  # samples -1 .. N
+    h = 1.0 / DEVICE_HZ
+    body = motion.body
+    imu_rel = body.foot_points()["imu"]
+    area = CELL_AREA * (body.height / 1.75) ** 2
+    # --- IMU pose: the foot frame, pitched by the shoe's drop and slightly rolled, axes re-ordered.
+    pos = motion.joints[idx][:, gait.ANKLES] + np.einsum("nfij,j->nfi", motion.foot_rot[idx], imu_rel)
+    mounts = [gait.rot_x(np.radians(rng.uniform(6.0, 14.0))) @ gait.rot_z(np.radians(rng.uniform(-3.0, 3.0)))
+              for _ in SIDES]
+    rot = np.stack([motion.foot_rot[idx, f] @ mounts[f] @ _IMU_AXES for f in range(2)], 1)  # [N+2, 2, 3, 3]
+    acc_world = (pos[2:] - 2 * pos[1:-1] + pos[:-2]) / (h * h) / gait.GRAVITY  # [N, 2, 3] g
+    rel = np.einsum("nfji,nfjk->nfik", rot[1:-1], rot[2:])  # R[n]^T R[n+1]
+    rate = np.degrees(so3_log(rel)) / h  # [N, 2, 3] deg/s, mean rate over the next sample interval
+    specific = acc_world.copy()
+    specific[..., 1] += 1.0  # an accelerometer feels the floor pushing up: +1 g at rest
+    acc_imu = np.einsum("nfji,nfj->nfi", rot[1:-1], specific)
+    acc_imu[:, 0] *= _MIRROR
+    rate[:, 0] *= -_MIRROR
+    # --- load: total force shared by the feet in contact, weight shifting slowly when standing.
+    n = n100
+    sel = idx[1:-1]
+    shift = 0.12 * _smooth_noise(rng, n, 3.0, DEVICE_HZ)
+    share = motion.load[sel] * np.stack([1 + shift, 1 - shift], -1)
+    share = share / np.maximum(share.sum(-1, keepdims=True), 1e-12)
+    foot_force = motion.force[sel, None] * share  # [N, 2]
+    idle = (1 - motion.gait[sel])[:, None]
+    out = np.zeros((n, FEATURES))
+    for f in range(2):
+        sway = 0.03 * idle * np.stack([_smooth_noise(rng, n, 2.0, DEVICE_HZ) for _ in range(2)], -1)
+        p = cell_pressures(foot_force[:, f], motion.roll[sel, f], motion.side[sel], sway, area)
+        acc, gyro = acc_imu[:, f], rate[:, f]
+        if noise:
+            p = p + np.where(p > 0.1, rng.normal(0.0, 0.12, p.shape), 0.0)
+            acc = acc + rng.normal(0.0, 0.01, acc.shape) + rng.uniform(-0.01, 0.01, 3)
+            gyro = gyro + rng.normal(0.0, 0.5, gyro.shape) + rng.uniform(-1.0, 1.0, 3)
+        p = np.maximum(_quantise(p, PRESSURE_STEP), 0.0)
+        force, cop = force_and_cop(p, area)
+        o = f * FEATURES_PER_SIDE
+        out[:, o + PRESSURE.start : o + PRESSURE.stop] = p
+        out[:, o + ACC.start : o + ACC.stop] = _quantise(acc, ACC_STEP)
+        out[:, o + GYRO.start : o + GYRO.stop] = _quantise(gyro, GYRO_STEP)
+        out[:, o + FORCE] = force
+        out[:, o + COP.start : o + COP.stop] = cop
+    world = out.copy()
+    for f, side in enumerate(SIDES):
+        o = f * FEATURES_PER_SIDE
+        world[:, o + ACC.start : o + ACC.stop] = world_acc_from_imu(out[:, o + ACC.start : o + ACC.stop],
+                                                                    rot[1:-1, f], side)
+    return {"imu_frame": out, "world": world, "imu_pos": pos[1:-1], "imu_rot": rot[1:-1],
+            "contact": motion.contact[sel]}
+
+
+# ----------------------------------------------------------------------------- clips
+
+
+def _rng(seed: Union[int, Sequence[int]]) -> np.random.Generator:
+    try:
+        return np.random.default_rng(seed)
+    except (TypeError, ValueError):
+        raise BridgeError(f"seed {seed!r} is not a non-negative integer (or a sequence of them)") from None
+
+
+def make_clip(duration_s: float = 60.0, seed: Union[int, Sequence[int]] = 0, *,
+              segments: Optional[Sequence[gait.SegmentSpec]] = None, height: Optional[float] = None,
+              noise: bool = True) -> SyntheticClip:
+    """A synthetic recording: same seed, same clip.
+
+    segments: None for a random sequence lasting duration_s, or a list of `gait.Segment` /
+    (kind, duration_s) pairs (kinds: stand, walk, turn, jog, side_step, stop; a pair gets random
+    speeds); then the clip lasts their total and duration_s is ignored.
+    height: body height in m (random in 1.55..1.95 when None). noise=False gives exact sensors.
+    """
+    rng = _rng(seed)
+    body = gait.make_body(rng, height)
+    if segments is None:
+        if not duration_s > 0:
+            raise BridgeError(f"duration_s {duration_s} must be > 0 seconds")
+        plan = gait.random_segments(duration_s, rng)
+    else:
+        plan = gait.resolve_segments(segments, rng)
+        duration_s = float(sum(s.duration_s for s in plan))
+    motion = gait.make_motion(plan, duration_s, body, rng)
+    n100 = int(round(duration_s * DEVICE_HZ))
+    n30 = int(round(duration_s * MODEL_HZ))
+    sensors = _sensor_frames(motion, rng, n100, noise)
+
+    i0 = gait.LEAD_S * gait.GRID_HZ
+    i100 = i0 + _DECIM_100 * np.arange(n100)
+    i30 = i0 + _DECIM_30 * np.arange(-1, n30)  # frame -1 gives the first frame's displacement
+    origin = motion.joints[i30[0], 0] * np.array([1.0, 0.0, 1.0])  # root of frame -1 on the origin
+    joints30 = motion.joints[i30] - origin
+    disp = joints30[1:, 0] - joints30[:-1, 0]  # [F, 3]
+    rel = joints30[1:, 1:] - joints30[1:, :1]  # [F, 21, 3] relative to the root, world orientation
+    poses66 = np.concatenate([disp, rel.reshape(n30, 63)], -1)
+    pick = np.rint(np.arange(n30) * DEVICE_HZ / MODEL_HZ).astype(int)  # nearest device sample
+    labels = np.asarray(gait.SEGMENT_KINDS)
+    f32 = np.float32
+    return SyntheticClip(
+        fps=MODEL_HZ,
+        joints=joints30[1:].astype(f32),
+        poses66=poses66.astype(f32),
+        insole=sensors["world"][pick].astype(f32),
+        insole_imu_frame=sensors["imu_frame"][pick].astype(f32),
+        joints_100=(motion.joints[i100] - origin).astype(f32),
+        insole_100=sensors["world"].astype(f32),
+        insole_100_imu_frame=sensors["imu_frame"].astype(f32),
+        t_100=(np.arange(n100) / DEVICE_HZ),
+        t=(np.arange(n30) / MODEL_HZ),
+        segments=labels[motion.label[i30[1:]]],
+        segments_100=labels[motion.label[i100]],
+        height=body.height,
+        mass=body.mass,
+        imu_pos_100=(sensors["imu_pos"] - origin).astype(f32),
+        imu_rot_100=sensors["imu_rot"].astype(f32),
+        contact_100=sensors["contact"],
+        frame_to_sample=pick,
+    )
+
+
+def dataset_seed(seed: int, index: int) -> Tuple[int, int, int]:
+    """The seed make_dataset gives clip `index`; never equal to a plain integer seed."""
+    return (int(seed), int(index), _DATASET_TAG)
+
+
+def make_dataset(n_clips: int, duration_s: float, seed: int, *, window: int = 100,
+                 stride: int = 50) -> Tuple[np.ndarray, np.ndarray]:
+    """Training windows from n_clips random clips: insole [N, W, 50] (model units), poses [N, W, 66].
+
+    Clip i uses make_clip(duration_s, dataset_seed(seed, i)), so integer seeds (demos, tests)
+    never coincide with training clips.
+    """
+    if n_clips < 1 or window < 1 or stride < 1:
+        raise BridgeError(f"make_dataset: n_clips {n_clips}, window {window}, stride {stride} must all be >= 1")
+    if int(round(duration_s * MODEL_HZ)) < window:
+        raise BridgeError(f"make_dataset: a {duration_s} s clip has fewer than window={window} frames at 30 Hz")
+    insoles, poses = [], []
+    for i in range(n_clips):
+        clip = make_clip(duration_s, dataset_seed(seed, i))
+        frames = len(clip.t)
+        for start in range(0, frames - window + 1, stride):
+            insoles.append(clip.insole[start : start + window])
+            poses.append(clip.poses66[start : start + window])
+    return np.stack(insoles), np.stack(poses)
