@@ -471,10 +471,11 @@ class FootTrack:
 def foot_rotation(yaw: np.ndarray, theta: np.ndarray, sign: float) -> np.ndarray:
     """[N] yaw, pitch (toe up > 0) -> [N, 3, 3] foot frame -> world.
 
-    Pointing the toes down also inverts the foot (its outer edge, +X on the left foot, drops),
-    as the subtalar joint couples the two; sign is +1 for the left foot, -1 for the right.
+    The foot also rolls with its pitch: toes up, outer edge down (landing on the outer heel);
+    toes down, rolling over the big toe. The recordings' swing-phase roll rates agree in sign.
+    sign is +1 for the left foot (whose outer edge is +X), -1 for the right.
     """
-    inversion = -0.25 * np.minimum(theta, 0.0)
+    inversion = 0.12 * theta
     return rot_y(yaw) @ rot_x(-theta) @ rot_z(-sign * inversion)
 
 

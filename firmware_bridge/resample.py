@@ -12,7 +12,7 @@ sample at or after T, gap = t_b - t_a):
 - a and b, gap <= max_gap_s            -> linear interpolation a + w (b - a), w = (T - t_a) / gap;
                                           VALID when b follows a (sequence step 1), else FILLED;
 - before the side's first sample       -> b held backwards, FILLED, if t_b - t0 <= max_gap_s;
-- after the side's last sample          -> a held forwards, FILLED, if t_end - t_a <= max_gap_s;
+- after the side's last sample         -> a held forwards, FILLED, if t_end - t_a <= max_gap_s;
 - anything longer                      -> MISSING: NaN features, and a `Gap` is reported.
 Interpolation runs in float64 and is rounded once to float32.
 
@@ -27,7 +27,7 @@ from __future__ import annotations
 import bisect
 import enum
 from dataclasses import dataclass
-from typing import Dict, Iterable, List, NamedTuple, Optional, Tuple
+from typing import Dict, Iterable, List, NamedTuple, Optional, Tuple, Union
 
 import numpy as np
 
@@ -93,7 +93,7 @@ def check_rate(rate: float, max_gap_s: float) -> None:
         raise BridgeError(f"max_gap_s {max_gap_s!r} is not a non-negative number: pass e.g. max_gap_s=0.2")
 
 
-def frame_time_us(t0_us: int, k, rate: float):
+def frame_time_us(t0_us: int, k: Union[float, np.ndarray], rate: float) -> Union[float, np.ndarray]:
     """Time of frame k (float64 µs; k may be an int array). (k * 1e6) / rate is exact whenever the
     true time is a whole number of µs, so a frame that should land on a sample does."""
     return t0_us + (k * 1e6) / rate

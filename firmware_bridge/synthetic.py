@@ -176,8 +176,9 @@ def _sensor_frames(motion: gait.Motion, rng: np.random.Generator, n100: int, noi
     area = CELL_AREA * (body.height / 1.75) ** 2
     # --- IMU pose: the foot frame, pitched by the shoe's drop and slightly rolled, axes re-ordered.
     pos = motion.joints[idx][:, gait.ANKLES] + np.einsum("nfij,j->nfi", motion.foot_rot[idx], imu_rel)
-    mounts = [gait.rot_x(np.radians(rng.uniform(6.0, 14.0))) @ gait.rot_z(np.radians(rng.uniform(-3.0, 3.0)))
-              for _ in SIDES]
+    # Mounted mirror-symmetrically: both insoles read a small +y at rest, as in the recordings.
+    mounts = [gait.rot_x(np.radians(rng.uniform(6.0, 14.0))) @ gait.rot_z(-sign * np.radians(rng.uniform(0.0, 5.0)))
+              for sign in (1.0, -1.0)]
     rot = np.stack([motion.foot_rot[idx, f] @ mounts[f] @ _IMU_AXES for f in range(2)], 1)  # [N+2, 2, 3, 3]
     acc_world = (pos[2:] - 2 * pos[1:-1] + pos[:-2]) / (h * h) / gait.GRAVITY  # [N, 2, 3] g
     rel = np.einsum("nfji,nfjk->nfik", rot[1:-1], rot[2:])  # R[n]^T R[n+1]
