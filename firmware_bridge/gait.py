@@ -191,6 +191,7 @@ class Segment:
 
 
 SegmentSpec = Union[Segment, Tuple[str, float]]
+_KIND_LIST = ", ".join(SEGMENT_KINDS)
 
 
 def random_segment(kind: str, duration_s: float, rng: np.random.Generator) -> Segment:
@@ -210,7 +211,7 @@ def random_segment(kind: str, duration_s: float, rng: np.random.Generator) -> Se
 
 _DURATIONS = {
     "stand": (1.5, 4.0), "walk": (4.0, 9.0), "turn": (2.5, 6.0),
-    "jog": (4.0, 8.0), "side_step": (2.0, 4.0), "stop": (0.8, 1.6),
+    "jog": (4.0, 8.0), "side_step": (2.0, 4.0), "stop": (1.8, 2.8),
 }
 _WEIGHTS = {"stand": 0.08, "walk": 0.30, "turn": 0.22, "jog": 0.13, "side_step": 0.10, "stop": 0.17}
 
@@ -220,7 +221,8 @@ def random_segments(duration_s: float, rng: np.random.Generator) -> list:
     out: list = []
     total, prev = 0.0, ""
     while total < duration_s:
-        kinds = [k for k in SEGMENT_KINDS if k != prev and not (prev in ("stand", "stop") and k in ("stand", "stop"))]
+        still = ("stand", "stop")
+        kinds = [k for k in SEGMENT_KINDS if k != prev and not (prev in still and k in still)]
         if not out:
             kinds = [k for k in kinds if k not in ("stand", "stop")]
         p = np.array([_WEIGHTS[k] for k in kinds])
@@ -246,9 +248,9 @@ def resolve_segments(segments: Sequence[SegmentSpec], rng: np.random.Generator) 
                     f"segment {i}: {spec!r} is not a Segment or a (kind, duration_s) pair"
                 ) from None
             if seg is None:
-                raise BridgeError(f"segment {i}: unknown kind {kind!r}: use one of {', '.join(SEGMENT_KINDS)}")
+                raise BridgeError(f"segment {i}: unknown kind {kind!r}: use one of {_KIND_LIST}")
         if seg.kind not in SEGMENT_KINDS:
-            raise BridgeError(f"segment {i}: unknown kind {seg.kind!r}: use one of {', '.join(SEGMENT_KINDS)}")
+            raise BridgeError(f"segment {i}: unknown kind {seg.kind!r}: use one of {_KIND_LIST}")
         if not seg.duration_s > 0:
             raise BridgeError(f"segment {i} ({seg.kind}): duration {seg.duration_s} s must be > 0")
         out.append(seg)
@@ -336,14 +338,19 @@ def gait_params(c: Controls, body: Body) -> GaitParams:
         return ((1 - j) * walk + j * jog) * (1 - sd) + side * sd
 
     # Cadence grows with speed; taller people take slower strides.
-    stride_hz = mix(np.maximum(0.8, 0.55 + 0.31 * walk_v), 0.95 + 0.17 * v, np.full_like(v, 0.9))
+    stride_hz = mix(np.maximum(0.8, 0.55 + 0.31 * walk_v), 0.95 + 0.17 * v, np.full_like(v, 1.1))
     stride_hz = stride_hz / np.sqrt(size)
-    duty = mix(0.62 - 0.03 * np.clip(walk_v - 0.8, 0.0, 0.8) / 0.8, np.full_like(v, 0.37), np.full_like(v, 0.6))
+    walk_duty = 0.62 - 0.03 * np.clip(walk_v - 0.8, 0.0, 0.8) / 0.8
+    duty = mix(walk_duty, np.full_like(v, 0.37), np.full_like(v, 0.6))
     stride = 1.0 / stride_hz
+    # Side steps open the stance by half a step on each side, so the trailing foot closes up to
+    # the leading one instead of crossing it.
+    width = body.height * mix(np.full_like(v, 0.045), np.full_like(v, 0.03), np.full_like(v, 0.06))
+    width = width + np.abs(c.v_side) * stride / 4
     return GaitParams(
         period=stride / 2,
         duty=duty,
-        width=body.height * mix(np.full_like(v, 0.045), np.full_like(v, 0.03), np.full_like(v, 0.06)),
+        width=width,
         toe_out=np.radians(mix(np.full_like(v, 7.0), np.full_like(v, 4.0), np.full_like(v, 3.0))),
         theta_strike=np.radians(mix(12.0 + 5.0 * walk_v, np.full_like(v, 8.0), np.full_like(v, 2.0))),
         theta_off=-np.radians(mix(30.0 + 10.0 * walk_v, np.full_like(v, 45.0), np.full_like(v, 10.0))),
@@ -434,10 +441,9 @@ def plan_steps(c: Controls, g: GaitParams, rng: np.random.Generator) -> Tuple[St
         prev_foot, prev_strike = foot, t_strike
         if t_strike > t_end:
             break
-        # Keep stepping while the body moves or the other foot is not yet under its hip.
-        nxt = t_strike + g.period[i_strike]
-        window = moving[i_strike : at(nxt + g.duty[i_strike] * g.period[i_strike]) + 1]
-        in_bout = bool(window.any()) or bool(deviates(1 - foot, planted[1 - foot], at(nxt + 0.3)))
+        # Keep stepping while the other foot would not be under its hip at its next mid-stance.
+        nxt = t_strike + g.period[i_strike] * (1 + g.duty[i_strike])
+        in_bout = bool(deviates(1 - foot, planted[1 - foot], at(nxt)))
         i_search = at(t_strike + 0.3)
 
     out = []
@@ -493,7 +499,8 @@ def foot_track(steps: Steps, t: np.ndarray, body: Body, sign: float) -> FootTrac
     heel, ball = pts["heel"], pts["ball"]
     centre_z = 0.5 * (heel[2] + ball[2])
     # Flat ankle of every placement: the foot centre sits on the planned point.
-    flat = steps.centre - _apply(rot_y(steps.yaw), np.array([0.0, 0.0, centre_z])) + [0.0, body.ankle_height, 0.0]
+    flat = steps.centre - _apply(rot_y(steps.yaw), np.array([0.0, 0.0, centre_z]))
+    flat[:, 1] += body.ankle_height
     k_all = len(steps.strike)
     # Stance k runs strike[k] .. toe_off[k+1]; roll phases are shrunk to fit short stances.
     dur = np.append(steps.toe_off[1:] - steps.strike[:-1], _FAR)
@@ -551,7 +558,8 @@ def foot_track(steps: Steps, t: np.ndarray, body: Body, sign: float) -> FootTrac
     theta_sw = _hermite(th0[jn], rate0[jn] * sw_len, th1[jn], 0.3 * rate1[jn] * sw_len, s)
     yaw0, yaw1 = steps.yaw[k], steps.yaw[k + 1]
     # The swinging foot turns its toes out a little on the way (zero rate at both ends).
-    yaw_sw = yaw0 + np.angle(np.exp(1j * (yaw1 - yaw0))) * _smoothstep(s) + sign * 0.09 * np.sin(np.pi * s) ** 2
+    yaw_sw = yaw0 + np.angle(np.exp(1j * (yaw1 - yaw0))) * _smoothstep(s)
+    yaw_sw += sign * 0.09 * np.sin(np.pi * s) ** 2
 
     ankle = np.where(in_stance[:, None], ankle_st, ankle_sw)
     theta = np.where(in_stance, theta_st, theta_sw)
@@ -566,7 +574,9 @@ def foot_track(steps: Steps, t: np.ndarray, body: Body, sign: float) -> FootTrac
 # ----------------------------------------------------------------------------- body motion
 
 
-def _step_phase(steps: Tuple[Steps, Steps], t: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _step_phase(
+    steps: Tuple[Steps, Steps], t: np.ndarray
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Phase between consecutive strikes of either foot.
 
     Returns u [T] in 0..1, the step period [T], the left-foot stride phase [T] in 0..1
@@ -610,12 +620,6 @@ def _jog_bounce(u: np.ndarray, period: np.ndarray, contact: np.ndarray) -> np.nd
     return np.where(s < tc, y_contact, y_flight)
 
 
-def _softmin(values: Sequence[np.ndarray], tau: float) -> np.ndarray:
-    x = np.stack(values)
-    m = x.min(axis=0)
-    return m - tau * np.log(np.exp(-(x - m) / tau).sum(axis=0))
-
-
 def _smooth_below(x: np.ndarray, half_width_s: float) -> np.ndarray:
     """A smooth curve that never exceeds x: running minimum over +-w, then a 2w Hann average."""
     w = max(1, int(round(half_width_s * GRID_HZ)))
@@ -624,7 +628,9 @@ def _smooth_below(x: np.ndarray, half_width_s: float) -> np.ndarray:
     return _hann_smooth(eroded, 2 * half_width_s)
 
 
-def _two_bone_ik(hip: np.ndarray, target: np.ndarray, pole: np.ndarray, l1: float, l2: float) -> Tuple[np.ndarray, np.ndarray]:
+def _two_bone_ik(
+    hip: np.ndarray, target: np.ndarray, pole: np.ndarray, l1: float, l2: float
+) -> Tuple[np.ndarray, np.ndarray]:
     """[T, 3] hip, ankle target, pole direction -> knee [T, 3] and the reachable ankle [T, 3]."""
     d_vec = target - hip
     d = np.linalg.norm(d_vec, axis=-1, keepdims=True)
@@ -654,91 +660,114 @@ class Motion:
     body: Body
 
 
-def make_motion(segments: Sequence[Segment], duration_s: float, body: Body, rng: np.random.Generator) -> Motion:
-    """Full-body motion for a segment schedule (internal grid, clip time 0 at index LEAD_S*GRID_HZ)."""
-    c = make_controls(segments, duration_s, heading0=float(rng.uniform(-np.pi, np.pi)))
-    g = gait_params(c, body)
-    steps = plan_steps(c, g, rng)
-    feet = [foot_track(s, c.t, body, sign) for s, sign in zip(steps, (1.0, -1.0))]
-    t, n = c.t, len(c.t)
-    u, period, stride, in_gait = _step_phase(steps, t)
-    v = np.clip(c.speed, 0.0, 3.2)
+def _pelvis_height(c: Controls, g: GaitParams, body: Body, feet: Sequence[FootTrack], root: np.ndarray,
+                   yaw_pelvis: np.ndarray, u: np.ndarray, period: np.ndarray, in_gait: np.ndarray) -> np.ndarray:
+    """[T] Hips height: a nominal bob (walking arcs, jogging bounce), capped by leg reach."""
+    v = np.clip(c.speed, 0.0, 1.8)
     size = body.height / 1.75
-    cos_s, sin_s = np.cos(2 * np.pi * stride), np.sin(2 * np.pi * stride)
-
-    # Pelvis on the floor: the planned path plus a sway over the stance foot (and idle sway).
-    idle = 1.0 - in_gait
-    drift = np.stack([_hann_smooth(rng.standard_normal(n), 2.0) for _ in range(2)], -1)
-    drift *= 0.01 * size / max(drift.std(), 1e-9)
-    sway = in_gait * size * ((1 - c.jog) * 0.02 + c.jog * 0.008) * np.sin(2 * np.pi * (stride - 0.05))
-    root = c.root + sway[:, None] * _left(c.heading)
-    root[:, 0] += idle * drift[:, 0]
-    root[:, 2] += idle * drift[:, 1]
-    yaw_pelvis = c.heading - in_gait * (0.035 + 0.02 * v) * cos_s * (1 - c.side)
-
-    # Pelvis height: a nominal bob, capped by what both legs can reach.
-    h_stand = body.hips_height - 0.004 * size
-    duty = g.duty
-    u_low = np.clip(duty - 0.5, 0.0, 0.2)
-    walk_bob = (0.008 + 0.006 * np.clip(v, 0, 1.8)) * size * (np.cos(2 * np.pi * u_low) - np.cos(2 * np.pi * (u - u_low)))
-    jog_bob = _jog_bounce(u, period, np.clip(2 * duty, 0.3, 0.95))
-    nominal = h_stand - size * (0.006 * np.clip(v, 0, 1.8) * (1 - c.jog) + 0.045 * c.jog)
-    nominal = nominal + in_gait * ((1 - c.jog) * walk_bob + c.jog * jog_bob)
-    hip_offsets = (body.offsets[1], body.offsets[5])
+    h_stand = body.hips_height - 0.004 * size  # knees just off straight
+    u_low = np.clip(g.duty - 0.5, 0.0, 0.2)  # middle of double support
+    bob_amp = (0.008 + 0.006 * v) * size
+    walk_bob = bob_amp * (np.cos(2 * np.pi * u_low) - np.cos(2 * np.pi * (u - u_low)))  # 0 at strikes
+    jog_bob = _jog_bounce(u, period, np.clip(2 * g.duty, 0.3, 0.95))
+    nominal = h_stand - size * (0.006 * v * (1 - c.jog) + 0.045 * c.jog)
+    # The step period changes at strikes; 50 ms of smoothing turns the resulting velocity kinks
+    # into brief accelerations instead of one-sample spikes.
+    nominal = _hann_smooth(nominal + in_gait * ((1 - c.jog) * walk_bob + c.jog * jog_bob), 0.05)
     reach = (body.thigh + body.shin) * 0.998
     ry_pelvis = rot_y(yaw_pelvis)
     caps = []
-    for f in (0, 1):
-        hip_xz = root + _apply(ry_pelvis, hip_offsets[f])
-        d2 = np.sum((hip_xz[:, [0, 2]] - feet[f].ankle[:, [0, 2]]) ** 2, -1)
-        caps.append(feet[f].ankle[:, 1] - hip_offsets[f][1] + np.sqrt(np.maximum(reach**2 - d2, (0.3 * reach) ** 2)))
+    for foot, hip_offset in zip(feet, (body.offsets[1], body.offsets[5])):
+        hip_xz = root + _apply(ry_pelvis, hip_offset)
+        d2 = np.sum((hip_xz[:, [0, 2]] - foot.ankle[:, [0, 2]]) ** 2, -1)
+        rise = np.sqrt(np.maximum(reach**2 - d2, (0.3 * reach) ** 2))
+        caps.append(foot.ankle[:, 1] - hip_offset[1] + rise)
     # Eroding the cap (running minimum) before smoothing keeps the smooth cap below the true one:
     # the pelvis starts lowering before a long step lands instead of dropping when it does.
     cap = _smooth_below(np.minimum(caps[0], caps[1]), 0.12)
-    height = _softmin([nominal, cap], tau=0.004 * size)
-    root[:, 1] = height
+    # Where the cap bites, lower the pelvis by a smoothed (never smaller) deficit: no kink where
+    # the nominal curve and the cap cross, and the nominal bob is kept wherever the legs reach.
+    deficit = np.maximum(nominal - cap, 0.0)
+    return nominal + _smooth_below(-deficit, 0.08)
 
-    # Ground force from the root's vertical acceleration (the root stands in for the centre of mass).
-    acc_y = np.gradient(np.gradient(height, 1.0 / GRID_HZ), 1.0 / GRID_HZ)
-    force = np.maximum(0.0, body.mass * (GRAVITY + _hann_smooth(acc_y, 0.03)))
 
-    joints = np.empty((n, 22, 3))
-    joints[:, 0] = root
-    off = body.offsets
-    lean = np.radians(3.0 + 2.0 * np.clip(v, 0, 1.8) * (1 - c.jog) + 8.0 * c.jog) * (1 - 0.7 * c.side)
-    ry_thorax = rot_y(c.heading + 0.5 * in_gait * (0.035 + 0.02 * v) * cos_s * (1 - c.side))
-    r_lower = ry_pelvis @ rot_x(lean * 0.5)
+def _upper_body(joints: np.ndarray, c: Controls, body: Body, yaw_pelvis: np.ndarray, swing: np.ndarray,
+                in_gait: np.ndarray) -> None:
+    """Fill joints 9..21 from the root (joints[:, 0]): lean, counter-rotation, arm swing."""
+    root, off = joints[:, 0], body.offsets
+    v = np.clip(c.speed, 0.0, 1.8)
+    lean = np.radians(3.0 + 2.0 * v * (1 - c.jog) + 8.0 * c.jog) * (1 - 0.7 * c.side)
+    # The thorax turns against the pelvis, half as much.
+    ry_thorax = rot_y(c.heading + 0.5 * in_gait * (0.035 + 0.02 * v) * swing * (1 - c.side))
+    r_lower = rot_y(yaw_pelvis) @ rot_x(lean * 0.5)
     r_upper = ry_thorax @ rot_x(lean)
-    r_head = ry_thorax @ rot_x(lean * 0.3)
+    r_head = ry_thorax @ rot_x(lean * 0.3)  # the head stays nearer upright than the trunk
     joints[:, 9] = root + _apply(r_lower, off[9])
     joints[:, 10] = joints[:, 9] + _apply(r_lower, off[10])
     joints[:, 11] = joints[:, 10] + _apply(r_upper, off[11])
     joints[:, 12] = joints[:, 11] + _apply(r_upper, off[12])
     joints[:, 13] = joints[:, 12] + _apply(r_head, off[13])
     # Arms hang down and swing against the legs; jogging bends the elbows.
-    arm_amp = in_gait * (1 - c.side) * ((1 - c.jog) * (0.15 + 0.15 * np.clip(v, 0, 1.8)) + c.jog * 0.5)
-    elbow = 0.25 + 0.1 * in_gait * (1 - c.jog) * np.clip(v, 0, 1.8) + c.jog * 1.15
-    for shoulder, sign, swing in ((14, 1.0, -cos_s), (18, -1.0, cos_s)):
+    arm_amp = in_gait * (1 - c.side) * ((1 - c.jog) * (0.15 + 0.15 * v) + c.jog * 0.5)
+    elbow = 0.25 + 0.1 * in_gait * (1 - c.jog) * v + c.jog * 1.15
+    for shoulder, sign, phase in ((14, 1.0, -swing), (18, -1.0, swing)):
         joints[:, shoulder] = joints[:, 11] + _apply(r_upper, off[shoulder])
         joints[:, shoulder + 1] = joints[:, shoulder] + _apply(r_upper, off[shoulder + 1])
-        flex = 0.05 + arm_amp * swing
+        flex = 0.05 + arm_amp * phase
         r_arm = r_upper @ rot_x(-flex) @ rot_z(sign * (0.1 + 0.1 * c.jog))
         upper = np.array([0.0, -np.linalg.norm(off[shoulder + 2]), 0.0])
         fore = np.array([0.0, -np.linalg.norm(off[shoulder + 3]), 0.0])
         joints[:, shoulder + 2] = joints[:, shoulder + 1] + _apply(r_arm, upper)
         joints[:, shoulder + 3] = joints[:, shoulder + 2] + _apply(r_arm @ rot_x(-(elbow + 0.5 * flex)), fore)
-    # Legs: two-bone IK from the hips to the ankles, knees bending towards the feet's forward.
+
+
+def _legs(joints: np.ndarray, body: Body, feet: Sequence[FootTrack], yaw_pelvis: np.ndarray) -> None:
+    """Fill joints 1..8: hips on the pelvis, knees by two-bone IK towards the feet's forward."""
+    root = joints[:, 0]
     toe_rel = body.foot_points()["toe"]
-    for f, hip_j in ((0, 1), (1, 5)):
-        hip = root + _apply(ry_pelvis, hip_offsets[f])
-        pole = _forward(feet[f].yaw) + _forward(yaw_pelvis)
-        knee, ankle = _two_bone_ik(hip, feet[f].ankle, pole, body.thigh, body.shin)
+    for foot, hip_j in zip(feet, (1, 5)):
+        hip = root + _apply(rot_y(yaw_pelvis), body.offsets[hip_j])
+        pole = _forward(foot.yaw) + _forward(yaw_pelvis)
+        knee, ankle = _two_bone_ik(hip, foot.ankle, pole, body.thigh, body.shin)
         joints[:, hip_j] = hip
         joints[:, hip_j + 1] = knee
         joints[:, hip_j + 2] = ankle
-        joints[:, hip_j + 3] = ankle + _apply(feet[f].rot, toe_rel)
+        joints[:, hip_j + 3] = ankle + _apply(foot.rot, toe_rel)
+
+
+def make_motion(
+    segments: Sequence[Segment], duration_s: float, body: Body, rng: np.random.Generator
+) -> Motion:
+    """Full-body motion for a segment schedule (internal grid, clip time 0 at index LEAD_S*GRID_HZ)."""
+    c = make_controls(segments, duration_s, heading0=float(rng.uniform(-np.pi, np.pi)))
+    g = gait_params(c, body)
+    steps = plan_steps(c, g, rng)
+    feet = [foot_track(s, c.t, body, sign) for s, sign in zip(steps, (1.0, -1.0))]
+    n = len(c.t)
+    u, period, stride, in_gait = _step_phase(steps, c.t)
+    v = np.clip(c.speed, 0.0, 3.2)
+    size = body.height / 1.75
+    swing = _hann_smooth(np.cos(2 * np.pi * stride), 0.05)  # +1 at left heel strike, -1 at right
+
+    # Pelvis on the floor: the planned path, a sway over the stance foot, an idle drift when still.
+    drift = np.stack([_hann_smooth(rng.standard_normal(n), 2.0) for _ in range(2)], -1)
+    drift *= 0.01 * size / max(drift.std(), 1e-9)
+    sway = in_gait * size * ((1 - c.jog) * 0.02 + c.jog * 0.008) * np.sin(2 * np.pi * (stride - 0.05))
+    root = c.root + _hann_smooth(sway, 0.05)[:, None] * _left(c.heading)
+    root[:, [0, 2]] += (1.0 - in_gait)[:, None] * drift
+    yaw_pelvis = c.heading - in_gait * (0.035 + 0.02 * v) * swing * (1 - c.side)
+    root[:, 1] = _pelvis_height(c, g, body, feet, root, yaw_pelvis, u, period, in_gait)
+
+    # Ground force from the root's vertical acceleration (the root stands in for the centre of mass).
+    acc_y = np.gradient(np.gradient(root[:, 1], 1.0 / GRID_HZ), 1.0 / GRID_HZ)
+    force = np.maximum(0.0, body.mass * (GRAVITY + _hann_smooth(acc_y, 0.03)))
+
+    joints = np.empty((n, 22, 3))
+    joints[:, 0] = root
+    _upper_body(joints, c, body, yaw_pelvis, swing, in_gait)
+    _legs(joints, body, feet, yaw_pelvis)
     return Motion(
-        t=t, label=c.label, joints=joints,
+        t=c.t, label=c.label, joints=joints,
         foot_rot=np.stack([feet[0].rot, feet[1].rot], 1),
         contact=np.stack([feet[0].contact, feet[1].contact], 1),
         load=np.stack([feet[0].load, feet[1].load], 1),

@@ -17,6 +17,9 @@ Rules the stream follows:
   alignment is as good as the first sample's latency, a few ms over USB). A side whose clock
   jumps back by more than `RESET_BACKSTEP_US` is a rebooted device: its port is re-anchored so
   time keeps increasing, as the FrameAssembler needs.
+- Order: one port delivers in the device's order. Two ports are merged in time order (the
+  FrameAssembler needs the sides roughly in step): a sample waits until the other side has one
+  at least as late, or at most `merge_wait_s` when the other side is silent.
 """
 from __future__ import annotations
 
@@ -40,6 +43,7 @@ DEFAULT_BAUDRATE = 460_800  # 2 insoles x 100 Hz x 119 bytes x 10 bits = 238 kbi
 READ_TIMEOUT_S = 0.05  # how long a read waits for a first byte: the stop/close latency
 SOCKET_READ_CHUNK = 4096
 DEFAULT_QUEUE = 20_000  # samples buffered for a slow consumer (100 s of two insoles)
+MERGE_WAIT_S = 0.25  # two ports: how long one side's samples wait for the other side's
 
 
 @dataclass(frozen=True)
@@ -58,7 +62,7 @@ class SerialGap:
 class SourceStats:
     """Counters of a SerialSource (a snapshot: `SerialSource.stats()` returns a copy)."""
 
-    samples: int = 0  # delivered
+    samples: int = 0  # accepted for the consumer
     drops: int = 0  # missing sequence numbers
     stale: int = 0  # duplicates and late samples discarded
     wrong_port: int = 0  # a side arriving on the other side's port (swapped cables?)
@@ -189,6 +193,14 @@ class _Port:
                 pass
 
     def _run(self) -> None:
+        try:
+            self._serve()
+        except Exception as e:  # noqa: BLE001 - a dead reader must not look like a quiet device
+            self.source._fail(f"serial reader for {self.url} stopped on an internal error "
+                              f"({type(e).__name__}: {e}); please report it")
+            self.close()
+
+    def _serve(self) -> None:
         stop = self.source._stop
         delay_first, delay_max = self.source.backoff
         delay = delay_first
@@ -245,6 +257,7 @@ class SerialSource:
         clock: Optional[str] = None,
         idle_timeout: Optional[float] = None,
         max_queue: int = DEFAULT_QUEUE,
+        merge_wait_s: float = MERGE_WAIT_S,
     ) -> None:
         _check_url(url, "url")
         if url_right is not None:
@@ -267,6 +280,8 @@ class SerialSource:
         self._cond = threading.Condition()
         self._queue: Deque[Sample] = collections.deque()
         self._max_queue = int(max_queue)
+        self._held: Dict[str, Deque[Tuple[Sample, float]]] = {s: collections.deque() for s in SIDES}
+        self._merge_wait_s = float(merge_wait_s)
         self._failure: Optional[str] = None
         self._stats = SourceStats()
         self._gaps: List[SerialGap] = []
@@ -278,6 +293,7 @@ class SerialSource:
             self._ports = [_Port(self, url, SIDES)]
         else:
             self._ports = [_Port(self, url, ("L",)), _Port(self, url_right, ("R",))]
+        self._merge = len(self._ports) > 1
         for port in self._ports:
             if not port.open() and not self.reconnect:
                 self.close()
@@ -292,7 +308,11 @@ class SerialSource:
         """The next sample, or None after `timeout` seconds (or once the source is closed)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         with self._cond:
-            while not self._queue:
+            while True:
+                ended = self._failure is not None or self._stop.is_set()
+                self._release_held(force=ended)
+                if self._queue:
+                    return self._queue.popleft()
                 if self._failure is not None:
                     raise BridgeError(self._failure)
                 if self._stop.is_set():
@@ -300,8 +320,9 @@ class SerialSource:
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
                     return None
-                self._cond.wait(left)
-            return self._queue.popleft()
+                # Held samples of a two-port merge fall due without any new data arriving.
+                wake = self._merge_wait_s / 4 if any(self._held.values()) else None
+                self._cond.wait(wake if left is None else left if wake is None else min(left, wake))
 
     def __iter__(self) -> Iterator[Sample]:
         """Samples until close(), a lost port without reconnect, or `idle_timeout` without data."""
@@ -372,6 +393,7 @@ class SerialSource:
         with self._cond:
             for sample in samples:
                 self._admit(port, sample)
+            self._release_held(force=False)
             self._cond.notify_all()
 
     def _admit(self, port: _Port, sample: Sample) -> None:
@@ -406,12 +428,31 @@ class SerialSource:
             self._gaps.append(SerialGap(side, reason or "drop", missing, sample.t_us, port.url))
             stats.drops += missing
             stats.drops_by_side[side] += missing
-        if len(self._queue) >= self._max_queue:
-            self._queue.popleft()
-            stats.overflows += 1
-        self._queue.append(sample)
         stats.samples += 1
         stats.samples_by_side[side] += 1
+        if self._merge:
+            self._held[side].append((sample, time.monotonic()))
+        else:
+            self._enqueue(sample)
+
+    def _enqueue(self, sample: Sample) -> None:
+        if len(self._queue) >= self._max_queue:
+            self._queue.popleft()
+            self._stats.overflows += 1
+        self._queue.append(sample)
+
+    def _release_held(self, force: bool) -> None:
+        """Two ports: move held samples to the queue in time order (holding the lock)."""
+        left, right = self._held["L"], self._held["R"]
+        now = time.monotonic()
+        while left or right:
+            if left and right:
+                first = left if left[0][0].t_us <= right[0][0].t_us else right
+            else:
+                first = left or right
+                if not force and now - first[0][1] < self._merge_wait_s:
+                    break  # the other side may still deliver an earlier sample
+            self._enqueue(first.popleft()[0])
 
     def _reconnected(self, port: _Port) -> None:
         with self._cond:

@@ -17,8 +17,10 @@ losing data; only the faults lose data.
 Fault SPEC, comma separated (probabilities per frame unless said otherwise):
     drop=P        frame not sent                       dup=P        frame sent twice
     truncate=P    only a random prefix of the frame    garbage=P    1..64 random bytes before the frame
-    flip=P        per byte: one random bit inverted    unplug=T[:D[:SIDE]]  at recording time T s the
-                  port disappears for D s (default 1) of recording time, then comes back (new pty)
+    flip=P        per byte: one random bit inverted
+    unplug=T[:D[:SIDE]]  at recording time T s (from the first sample) the port disappears for
+                  D s (default 1) of recording time, then comes back as a new pty
+    stall=T[:D[:SIDE]]   the device stops sending for D s (its samples are lost), port kept open
 """
 from __future__ import annotations
 
@@ -59,6 +61,10 @@ class Faults:
     garbage: float = 0.0
     flip: float = 0.0
     unplugs: List[Unplug] = field(default_factory=list)
+    stalls: List[Unplug] = field(default_factory=list)
+
+    def stalled(self, t_s: float, side: str) -> bool:
+        return any(u.at_s <= t_s < u.at_s + u.duration_s and u.side in (None, side) for u in self.stalls)
 
 
 _PROBABILITIES = ("drop", "dup", "truncate", "garbage", "flip")
@@ -76,13 +82,14 @@ def parse_faults(spec: str) -> Faults:
                 if not 0.0 <= p <= 1.0:
                     raise ValueError
                 setattr(faults, name, p)
-            elif name == "unplug":
-                faults.unplugs.append(_parse_unplug(value))
+            elif name in ("unplug", "stall"):
+                (faults.unplugs if name == "unplug" else faults.stalls).append(_parse_unplug(value))
             else:
                 raise BridgeError(f"--faults: unknown fault {name!r} in {item!r}: use "
-                                  f"{', '.join(_PROBABILITIES)} or unplug")
+                                  f"{', '.join(_PROBABILITIES)}, unplug or stall")
         except ValueError:
-            hint = "T[:D[:L|R]] with T, D >= 0 seconds" if name == "unplug" else "a probability 0..1"
+            timed = name in ("unplug", "stall")
+            hint = "T[:D[:L|R]] with T, D >= 0 seconds" if timed else "a probability 0..1"
             raise BridgeError(f"--faults: bad value in {item!r}: expected {hint}") from None
     faults.unplugs.sort(key=lambda u: u.at_s)
     return faults
@@ -328,6 +335,9 @@ def replay(samples: Sequence[Sample], ports: Dict[str, PtyPort], speed: float, f
                 port.plug()
                 del down_until[port]
         port = ports[sample.side] if sample.side in ports else ports["*"]
+        if faults.stalled(t_s, sample.side):
+            counters.lost += 1
+            continue
         wire = injector.apply(encode(sample))
         if not wire:
             counters.faulted += 1
@@ -348,7 +358,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed", type=float, default=1.0,
                         help="replay rate, x real time (default 1; 0 = as fast as the host reads)")
     parser.add_argument("--faults", default="", metavar="SPEC",
-                        help="e.g. drop=0.01,flip=0.001,garbage=0.01,truncate=0.001,dup=0.001,unplug=5:1")
+                        help="e.g. drop=0.01,flip=0.001,garbage=0.01,truncate=0.001,dup=0.001,"
+                             "unplug=5:1,stall=8:0.5")
     parser.add_argument("--seed", type=int, default=0, help="random seed of the faults (and synthetic data)")
     parser.add_argument("--synthetic", type=float, metavar="SECONDS",
                         help="replay a synthetic walk of this length instead of a recording")
@@ -375,7 +386,7 @@ def run(args: argparse.Namespace) -> int:
         counters = replay(samples, ports, args.speed, faults, args.seed, args.loop)
         for port in ports.values():
             port.drain(DRAIN_TIMEOUT_S)
-        print(f"simulate: sent {counters.sent} frames, lost {counters.lost} (no host), "
+        print(f"simulate: sent {counters.sent} frames, lost {counters.lost} (no host, stalls), "
               f"dropped {counters.faulted} (faults)", file=sys.stderr)
     finally:
         for port in ports.values():

@@ -44,15 +44,15 @@ CELL_AREA = np.array([12.4, 11.1, 13.4, 13.1, 13.1, 13.0, 18.0, 18.2,
                       15.7, 12.4, 12.5, 12.7, 10.2, 10.1, 12.5, 6.5])
 # How readily each cell takes load (the medial arch, cell 7, hardly touches the ground; the
 # hallux, cell 14, carries the push-off).
-_CELL_GAIN = np.array([1.0, 1.0, 0.95, 0.95, 0.55, 0.9, 0.08, 0.7,
-                       0.75, 0.85, 1.1, 1.0, 0.85, 1.6, 0.5, 0.6])
+_CELL_GAIN = np.array([1.5, 1.2, 1.0, 0.9, 0.6, 0.8, 0.08, 1.1,
+                       0.8, 0.55, 0.75, 0.9, 1.4, 2.3, 0.7, 0.9])
 PRESSURE_STEP = 0.25  # N/cm²
 ACC_STEP = 1.0 / 2048  # g
 GYRO_STEP = 0.07  # deg/s
 _ROLL_KNOTS = np.array([0.0, 0.2, 0.5, 0.8, 1.0])  # heel strike, flat, heel off, late push, toe-off
-_COP_X = np.array([-0.36, -0.22, -0.02, 0.22, 0.36])
+_COP_X = np.array([-0.38, -0.30, -0.05, 0.22, 0.36])
 _COP_Y = np.array([-0.04, -0.12, -0.16, 0.0, 0.08])
-_SPREAD_X = np.array([0.09, 0.18, 0.28, 0.16, 0.10])
+_SPREAD_X = np.array([0.09, 0.14, 0.28, 0.16, 0.10])
 _SPREAD_Y = 0.25
 _MIRROR = np.array([1.0, -1.0, 1.0])  # the left insole's axes against a right-handed frame
 _IMU_AXES = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # IMU x,y,z in foot axes
@@ -177,8 +177,10 @@ def _sensor_frames(motion: gait.Motion, rng: np.random.Generator, n100: int, noi
     # --- IMU pose: the foot frame, pitched by the shoe's drop and slightly rolled, axes re-ordered.
     pos = motion.joints[idx][:, gait.ANKLES] + np.einsum("nfij,j->nfi", motion.foot_rot[idx], imu_rel)
     # Mounted mirror-symmetrically: both insoles read a small +y at rest, as in the recordings.
-    mounts = [gait.rot_x(np.radians(rng.uniform(6.0, 14.0))) @ gait.rot_z(-sign * np.radians(rng.uniform(0.0, 5.0)))
-              for sign in (1.0, -1.0)]
+    mounts = [
+        gait.rot_x(np.radians(rng.uniform(6.0, 14.0))) @ gait.rot_z(-sign * np.radians(rng.uniform(0.0, 5.0)))
+        for sign in (1.0, -1.0)
+    ]
     rot = np.stack([motion.foot_rot[idx, f] @ mounts[f] @ _IMU_AXES for f in range(2)], 1)  # [N+2, 2, 3, 3]
     acc_world = (pos[2:] - 2 * pos[1:-1] + pos[:-2]) / (h * h) / gait.GRAVITY  # [N, 2, 3] g
     rel = np.einsum("nfji,nfjk->nfik", rot[1:-1], rot[2:])  # R[n]^T R[n+1]
@@ -240,7 +242,8 @@ def make_clip(duration_s: float = 60.0, seed: Union[int, Sequence[int]] = 0, *,
     segments: None for a random sequence lasting duration_s, or a list of `gait.Segment` /
     (kind, duration_s) pairs (kinds: stand, walk, turn, jog, side_step, stop; a pair gets random
     speeds); then the clip lasts their total and duration_s is ignored.
-    height: body height in m (random in 1.55..1.95 when None). noise=False gives exact sensors.
+    height: body height in m (random in 1.55..1.95 when None). noise=False leaves out the random
+    sensor noise and biases (readings are still quantised like the device's).
     """
     rng = _rng(seed)
     body = gait.make_body(rng, height)
@@ -302,9 +305,9 @@ def make_dataset(n_clips: int, duration_s: float, seed: int, *, window: int = 10
     never coincide with training clips.
     """
     if n_clips < 1 or window < 1 or stride < 1:
-        raise BridgeError(f"make_dataset: n_clips {n_clips}, window {window}, stride {stride} must all be >= 1")
+        raise BridgeError(f"make_dataset: n_clips={n_clips} window={window} stride={stride}: use values >= 1")
     if int(round(duration_s * MODEL_HZ)) < window:
-        raise BridgeError(f"make_dataset: a {duration_s} s clip has fewer than window={window} frames at 30 Hz")
+        raise BridgeError(f"make_dataset: {duration_s} s clips are shorter than window={window} frames")
     insoles, poses = [], []
     for i in range(n_clips):
         clip = make_clip(duration_s, dataset_seed(seed, i))

@@ -20,7 +20,7 @@ COMMANDS = {
     "run": ("s2m_embedded.cmd_run", "live reconstruction from serial insoles"),
     "tail": ("s2m_embedded.cmd_tail", "print poses from a shared-memory ring as JSON lines"),
     "demo": ("s2m_embedded.cmd_demo", "reconstruct a synthetic walk with the bundled demo model"),
-    "verify": ("s2m_embedded.cmd_verify", "compare a bundle against its PyTorch checkpoints"),
+    "verify": ("weights_tools.verify", "compare a bundle against its PyTorch checkpoints"),
     "simulate": ("firmware_bridge.simulator", "replay a recording as a serial insole device on a pty"),
 }
 

@@ -1,4 +1,4 @@
-"""Elementwise kernels of the transformer: exact GELU, LayerNorm, softmax, and their threading.
+"""Elementwise kernels of the transformer: exact GELU, LayerNorm, softmax.
 
 A naive NumPy transformer at Step2Motion's size spends more time here than in matrix products:
 every NumPy operation is a pass over memory and a temporary. These kernels work in place on
@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import math
 import os
-from concurrent.futures import ThreadPoolExecutor
-from typing import Callable
 
 import numpy as np
 
-LN_EPS = 1e-5  # torch.nn.LayerNorm default, used by every norm of the authors' networks
+LN_EPS = 1e-5
+# NumPy cannot set the CPU's flush-to-zero mode, and arithmetic on subnormal floats (below
+# 1.2e-38, what exp() of anything under -87 gives) is ~100x slower on x86 and ARM alike; so
+# exponents are floored at -80. exp(-80) = 1.8e-35: invisible next to the 1 of a softmax row's
+# maximum or of GELU's x.
+EXP_FLOOR = np.float32(-80.0)  # torch.nn.LayerNorm default, used by every norm of the authors' networks
 
 # Normal upper tail Q(a) = phi(a) * t * P(t), t = 1 / (1 + p a), a >= 0: the classic five-term
 # approximation of the normal distribution (Abramowitz & Stegun 26.2.17, |error| < 7.5e-8,
@@ -41,6 +44,7 @@ def gelu_(x: np.ndarray, a: np.ndarray, t: np.ndarray, poly: np.ndarray) -> np.n
         poly *= t
     np.multiply(a, a, out=t)  # t is free again: phi(|x|) without its constant, exp(-x^2 / 2)
     t *= np.float32(-0.5)
+    np.maximum(t, EXP_FLOOR, out=t)  # no subnormal results: they slow every later pass ~100x
     np.exp(t, out=t)
     poly *= t
     poly *= a  # |x| Q(|x|)
@@ -73,32 +77,17 @@ def softmax_rows_(s: np.ndarray) -> np.ndarray:
     """
     m = s.max(axis=-1, keepdims=True)
     np.subtract(s, m, out=s)
+    np.maximum(s, EXP_FLOOR, out=s)  # exp(-80) = 1.8e-35 stays a normal float32 (see EXP_FLOOR)
     np.exp(s, out=s)
     return s.sum(axis=-1, keepdims=True)
 
 
-class RowSplitter:
-    """Runs an in-place kernel over row blocks of arrays in parallel threads."""
-
-    def __init__(self, threads: int | None = None, min_rows: int = 64) -> None:
-        n = threads if threads is not None else int(os.environ.get("S2M_THREADS", os.cpu_count() or 1))
-        self.threads = max(1, n)
-        self.min_rows = min_rows
-        self._pool = ThreadPoolExecutor(self.threads - 1) if self.threads > 1 else None
-
-    def __call__(self, fn: Callable[..., object], *arrays: np.ndarray) -> None:
-        """fn(*row_block_of_each_array) for blocks of axis 0 (arrays flattened to 2-D rows)."""
-        flat = [a.reshape(-1, a.shape[-1]) for a in arrays]
-        rows = flat[0].shape[0]
-        n = min(self.threads, rows // self.min_rows) if self._pool is not None else 1
-        if n <= 1:
-            fn(*flat)
-            return
-        edges = [rows * i // n for i in range(n + 1)]
-        jobs = [
-            self._pool.submit(fn, *(a[edges[i]: edges[i + 1]] for a in flat))  # type: ignore[union-attr]
-            for i in range(1, n)
-        ]
-        fn(*(a[edges[0]: edges[1]] for a in flat))
-        for j in jobs:
-            j.result()
+def default_threads() -> int:
+    """Threads for the runtime: $S2M_THREADS, else the cores this process may use."""
+    env = os.environ.get("S2M_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1

@@ -12,15 +12,17 @@ heads, 8 cross-attention heads (one per insole component), dk = d / 8.
 """
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
-from . import bundle
+from . import blas, bundle
 from .errors import S2MError
-from .kernels import RowSplitter, gelu_, softmax_rows_, standardize_
+from .kernels import default_threads, gelu_, softmax_rows_, standardize_
 from .normalizer import Normalizer
 
 F32 = np.float32
@@ -62,41 +64,42 @@ def _fold_norm(p: Dict[str, np.ndarray], norm: str, w_t: np.ndarray, b: np.ndarr
     return np.ascontiguousarray(g[:, None] * w_t, F32), (b + beta @ w_t).astype(F32)
 
 
-def _gelu(x: np.ndarray, split: RowSplitter) -> np.ndarray:
+def _gelu(x: np.ndarray) -> np.ndarray:
+    """Exact GELU in place.  [..., n] -> [..., n]"""
     scratch = np.empty((3,) + x.shape, F32)
-    split(gelu_, x, scratch[0], scratch[1], scratch[2])
-    return x
+    return gelu_(x, scratch[0], scratch[1], scratch[2])
 
 
-def _standardize(x: np.ndarray, split: RowSplitter) -> np.ndarray:
-    out = np.empty_like(x)
-    split(standardize_, x, out)
-    return out
+def _standardize(x: np.ndarray) -> np.ndarray:
+    """LayerNorm without affine (folded into the next linear).  [..., d] -> [..., d]"""
+    return standardize_(x, np.empty(x.shape, F32))
 
 
-def _attend(q: np.ndarray, k: np.ndarray, v: np.ndarray, split: RowSplitter) -> np.ndarray:
-    """softmax(q k^T) v, the scale already in q.  q [B, h, Nq, e], k [B, h, Nk, e], v [B, h, Nk, e],
-    all C-contiguous (NumPy hands strided batches to a slow non-BLAS loop) -> [B, h, Nq, e]."""
-    s = np.matmul(q, k.swapaxes(-1, -2))  # [B, h, Nq, Nk]; a transposed contiguous k is BLAS-able
-    sums = np.empty(s.shape[:-1] + (1,), F32)
+def _attend(q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """softmax(q k^T) v, the scale already in q.  q [b, h, Nq, e], k, v [b, h, Nk, e] -> [b, h, Nq, e].
 
-    def block(rows: np.ndarray, out: np.ndarray) -> None:
-        out[...] = softmax_rows_(rows)
-
-    split(block, s, sums)
-    o = np.matmul(s, v)  # [B, h, Nq, e]
-    o /= sums
+    k, v must be C-contiguous (k enters as a transposed view, which BLAS takes as is).
+    """
+    s = np.matmul(q, k.swapaxes(-1, -2))  # [b, h, Nq, Nk]
+    sums = softmax_rows_(s)
+    o = np.matmul(s, v)
+    o /= sums  # normalise the small [Nq, e] product rather than the [Nq, Nk] weights
     return o
 
 
-def _mha(p: Dict[str, Any], x: np.ndarray, split: RowSplitter) -> np.ndarray:
-    """torch MultiheadAttention (packed in_proj), on already-standardized x.  [B, N, d] -> [B, N, d]."""
-    B, N, d = x.shape
+def _heads_to_rows(o: np.ndarray) -> np.ndarray:
+    """[b, h, n, e] -> [b n, h e]: heads concatenated per token."""
+    b, h, n, e = o.shape
+    return o.transpose(0, 2, 1, 3).reshape(b * n, h * e)
+
+
+def _mha(p: Dict[str, Any], x: np.ndarray) -> np.ndarray:
+    """torch MultiheadAttention (packed in_proj) on standardized x, without out_proj's bias.  [b, N, d] -> [b, N, d]"""
+    b, N, d = x.shape
     H = p["heads"]
-    qkv = x.reshape(B * N, d) @ p["in_w"] + p["in_b"]  # [B N, 3d]
-    q, k, v = np.ascontiguousarray(qkv.reshape(B, N, 3, H, d // H).transpose(2, 0, 3, 1, 4))  # [B, H, N, e] each
-    o = _attend(q, k, v, split).transpose(0, 2, 1, 3).reshape(B * N, d)  # heads concatenated
-    return (o @ p["out_w"]).reshape(B, N, d)  # out_proj bias is added by the caller
+    qkv = x.reshape(b * N, d) @ p["in_w"] + p["in_b"]  # [b N, 3d]
+    q, k, v = np.ascontiguousarray(qkv.reshape(b, N, 3, H, d // H).transpose(2, 0, 3, 1, 4))  # [b, H, N, e] each
+    return (_heads_to_rows(_attend(q, k, v)) @ p["out_w"]).reshape(b, N, d)
 
 
 def _prepare_mha(p: Dict[str, np.ndarray], prefix: str, norm: Optional[str], heads: int) -> Dict[str, Any]:
@@ -123,7 +126,7 @@ def _prepare_prior(p: Dict[str, np.ndarray], cond: Dict[str, np.ndarray], cfg: D
     w0, b0 = _lin(p, "timestep_emb.0")
     w2, b2 = _lin(p, "timestep_emb.2")
     h = pe[: T + 1] @ w0 + b0
-    t_emb = _gelu(np.ascontiguousarray(h, F32), RowSplitter(1)) @ w2 + b2  # [T+1, d]
+    t_emb = _gelu(np.ascontiguousarray(h, F32)) @ w2 + b2  # [T+1, d]
     layers = []
     for l in range(L):
         pre = f"decoder_layers.{l}"
@@ -184,7 +187,9 @@ class Model:
         self.normalizer = Normalizer.from_manifest(manifest["normalizer"])
         self.params = arrays  # the authors' names, float32, untouched
         self.path = path
-        self.split = RowSplitter(threads)
+        self.threads = max(1, threads if threads is not None else default_threads())
+        # our own threads split each denoising step; BLAS then runs single-threaded inside them
+        self._pool = ThreadPoolExecutor(self.threads - 1) if self.threads > 1 and blas.controllable() else None
         self._prior = _prepare_prior(arrays["model_prior"], arrays["model"], self.config)
         self._cond = _prepare_cond(arrays["model"], self.config)
         self._trans = _prepare_trans(arrays["model_trans"], self.config)
@@ -208,8 +213,8 @@ class Model:
         B, W, _ = c.shape
         emb = np.empty((B, 8, W, P["d"]), F32)
         for i, (sl, ((w0, b0), (w2, b2), (w4, b4))) in enumerate(P["mlps"]):
-            h = _gelu(c[:, :, sl] @ w0 + b0, self.split)  # [B, W, n_i] -> [B, W, d]
-            h = _gelu(h @ w2 + b2, self.split)
+            h = _gelu(c[:, :, sl] @ w0 + b0)  # [B, W, n_i] -> [B, W, d]
+            h = _gelu(h @ w2 + b2)
             emb[:, i] = h @ w4 + b4 + P["pe"][:W]  # c_mask = 1 at inference
         keys, values = [], []
         for proj_k, bias_k, proj_v, bias_v in P["kv"]:
@@ -243,13 +248,7 @@ class Model:
             np.matmul(x[:, :, lo:hi], w_t, out=h[:, i])  # [B, W, k] -> [B, W, d]
             h[:, i] += bias_pe
         h = h.reshape(B, 3 * W, d)
-        for l, layer in enumerate(P["layers"]):
-            h += _mha(layer["attn"], _standardize(h, self.split), self.split)
-            h += layer["step_bias"][tt][:, None, :]  # out_proj bias + linear_tmp(t_emb)
-            if n_cond:
-                h[:n_cond] += self._control(layer, l, h[:n_cond], cond)  # type: ignore[arg-type]
-            u = _standardize(h, self.split).reshape(B * 3 * W, d) @ layer["w1"] + layer["b1"]
-            h += (_gelu(u, self.split) @ layer["w2"] + layer["b2"]).reshape(B, 3 * W, d)
+        self._run_parts(h, tt, cond, n_cond)
         h = h.reshape(B, 3, W, d)
         out = np.empty((B, W, 63), F32)
         for i, (lo, hi, w_t, b) in enumerate(P["out"]):
@@ -257,14 +256,80 @@ class Model:
             out[:, :, lo:hi] += b
         return out
 
-    def _control(self, layer: Dict[str, Any], l: int, h: np.ndarray, cond: Condition) -> np.ndarray:
-        """Cross-attention to the insole embeddings; head i sees component i only.  [B, N, d] -> [B, N, d]."""
+    def _run_parts(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int) -> None:
+        """The transformer layers on h [B, N, d] in place, split over this model's threads.
+
+        B >= threads: each thread takes whole windows (no synchronisation at all). B = 1 (a live
+        window): each thread takes a block of token rows; everything but self-attention is
+        row-local, so the threads meet once per layer, when every row's keys and values exist.
+        """
         B, N, d = h.shape
+        n = 1 if self._pool is None else min(self.threads, max(B, N // 64))
+        if n == 1:
+            self._layers(h, tt, cond, n_cond, slice(0, B), slice(0, N), None, None)
+            return
+        if B >= n:
+            parts = [(slice(B * i // n, B * (i + 1) // n), slice(0, N)) for i in range(n)]
+            barrier, kv = None, None
+        else:
+            parts = [(slice(0, B), slice(N * i // n, N * (i + 1) // n)) for i in range(n)]
+            barrier = threading.Barrier(n)
+            L, H = len(self._prior["layers"]), self._prior["layers"][0]["attn"]["heads"]
+            kv = np.empty((L, 2, B, H, N, d // H), F32)  # per layer, so no thread overwrites keys in use
+
+        def work(bs: slice, rs: slice) -> None:
+            try:
+                self._layers(h, tt, cond, n_cond, bs, rs, barrier, kv)
+            except BaseException:
+                if barrier is not None:
+                    barrier.abort()  # never leave the other threads waiting
+                raise
+
+        with blas.single_threaded():
+            jobs = [self._pool.submit(work, *part) for part in parts[1:]]  # type: ignore[union-attr]
+            try:
+                work(*parts[0])
+            finally:
+                errors = [j.exception() for j in jobs]
+        for e in errors:
+            if e is not None and not isinstance(e, threading.BrokenBarrierError):
+                raise e
+
+    def _layers(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int, bs: slice,
+                rs: slice, barrier: Optional[threading.Barrier], kv: Optional[np.ndarray]) -> None:
+        """Rows `rs` of windows `bs` of h [B, N, d] through every layer, in place."""
+        own = h[bs, rs]  # [b, n, d] view: this thread's rows
+        b, n, d = own.shape
+        c_end = max(0, min(bs.stop, n_cond) - bs.start)  # own windows [0, c_end) are conditioned
+        c_part = None if c_end == 0 else cond.take(slice(bs.start, bs.start + c_end))  # type: ignore[union-attr]
+        for l, layer in enumerate(self._prior["layers"]):
+            attn = layer["attn"]
+            H = attn["heads"]
+            e = d // H
+            qkv = _standardize(own).reshape(b * n, d) @ attn["in_w"] + attn["in_b"]  # [b n, 3d]
+            qkv = qkv.reshape(b, n, 3, H, e).transpose(2, 0, 3, 1, 4)  # [3, b, H, n, e] view
+            q = np.ascontiguousarray(qkv[0])
+            if kv is None:  # this thread has every row of its windows
+                k, v = np.ascontiguousarray(qkv[1]), np.ascontiguousarray(qkv[2])
+            else:
+                kv[l, :, bs, :, rs] = qkv[1:]
+                barrier.wait()  # type: ignore[union-attr]  # all rows' keys and values are in
+                k, v = kv[l, 0, bs], kv[l, 1, bs]
+            own += (_heads_to_rows(_attend(q, k, v)) @ attn["out_w"]).reshape(b, n, d)
+            own += layer["step_bias"][tt[bs]][:, None, :]  # out_proj bias + linear_tmp(t_emb)
+            if c_part is not None:
+                own[:c_end] += self._control(layer, l, own[:c_end], c_part)
+            u = _standardize(own).reshape(b * n, d) @ layer["w1"] + layer["b1"]
+            own += (_gelu(u) @ layer["w2"] + layer["b2"]).reshape(b, n, d)
+
+    def _control(self, layer: Dict[str, Any], l: int, h: np.ndarray, cond: Condition) -> np.ndarray:
+        """Cross-attention to the insole embeddings; head i sees component i only.  [b, n, d] -> [b, n, d]"""
+        b, n, d = h.shape
         dk = d // bundle.CROSS_HEADS
-        q = _standardize(h, self.split).reshape(B * N, d) @ layer["q_w"] + layer["q_b"]
-        q = np.ascontiguousarray(q.reshape(B, N, bundle.CROSS_HEADS, dk).transpose(0, 2, 1, 3))  # [B, 8, N, dk]
-        o = _attend(q, cond.keys[l], cond.values[l], self.split)  # [B, 8, N, dk]
-        return (o.transpose(0, 2, 1, 3).reshape(B * N, d) @ layer["o_w"]).reshape(B, N, d)
+        q = _standardize(h).reshape(b * n, d) @ layer["q_w"] + layer["q_b"]
+        q = np.ascontiguousarray(q.reshape(b, n, bundle.CROSS_HEADS, dk).transpose(0, 2, 1, 3))  # [b, 8, n, dk]
+        o = _attend(q, cond.keys[l], cond.values[l])  # [b, 8, n, dk]
+        return (_heads_to_rows(o) @ layer["o_w"]).reshape(b, n, d)
 
     # ---- the displacement predictor: once per window ------------------------------------
     def displacement(self, c_norm: np.ndarray) -> np.ndarray:
@@ -273,12 +338,12 @@ class Model:
         P = self._trans
         B, W, _ = c.shape
         (w0, b0), (w2, b2) = P["emb0"], P["emb2"]
-        h = _gelu(c[:, :, IMU_FEATURES] @ w0 + b0, self.split) @ w2 + b2 + P["pe"][:W]  # [B, W, d]
-        h = h + _mha(P["attn"], h, self.split) + P["attn"]["out_b"]
-        h = _standardize(h, self.split) * P["norm1"][0] + P["norm1"][1]
+        h = _gelu(c[:, :, IMU_FEATURES] @ w0 + b0) @ w2 + b2 + P["pe"][:W]  # [B, W, d]
+        h = h + _mha(P["attn"], h) + P["attn"]["out_b"]
+        h = _standardize(h) * P["norm1"][0] + P["norm1"][1]
         (w1, b1), (w2f, b2f) = P["w1"], P["w2"]
-        h = h + _gelu(h @ w1 + b1, self.split) @ w2f + b2f
-        h = _standardize(h, self.split) * P["norm2"][0] + P["norm2"][1]
+        h = h + _gelu(h @ w1 + b1) @ w2f + b2f
+        h = _standardize(h) * P["norm2"][0] + P["norm2"][1]
         w, b = P["out"]
         return (h @ w + b).astype(F32)
 

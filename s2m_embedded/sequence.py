@@ -106,7 +106,7 @@ class _Sampler:
             carry: Optional[np.ndarray]) -> Tuple[np.ndarray, np.ndarray]:
         """x0 [B, W, 63] of the windows, and the last window's trajectory [S, W, 63] (its x at
         every level, after inpainting) that the next window inpaints from."""
-        B, W = len(plans), self.model.window
+        W = self.model.window
         cond = self.model.condition(c_norm)
         guided = self.w < 1.0
         x = np.stack([self.noise(p.index, 0) for p in plans]).astype(F32)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -201,3 +202,15 @@ def test_encode_refuses_what_the_frame_cannot_carry(kwargs: dict, match: str) ->
         setattr(s, k, v)
     with pytest.raises(BridgeError, match=match):
         encode(s)
+
+
+def test_protocol_md_table_matches_the_module() -> None:
+    doc = (Path(protocol.__file__).parent / "PROTOCOL.md").read_text(encoding="utf-8")
+    table = [line for line in doc.splitlines() if line.startswith("|") and line[1:8].strip().isdigit()]
+    rows = [line.split("|")[1:4] for line in table]
+    offsets = [int(r[0]) for r in rows]
+    sizes = [int(r[1]) for r in rows]
+    assert [o + s for o, s in zip(offsets, sizes)][:-1] == offsets[1:]  # contiguous
+    assert offsets[-1] == protocol.CRC_OFFSET and offsets[-1] + sizes[-1] == protocol.FRAME_LEN
+    assert dict(zip((r[2].strip() for r in rows), offsets))["pressure[16]"] == protocol.PAYLOAD_OFFSET
+    assert f"{protocol.WIRE_LEN} bytes" in doc and f"{protocol.MAX_CHUNK} bytes" in doc

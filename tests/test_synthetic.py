@@ -10,7 +10,7 @@ import pytest
 from firmware_bridge import gait
 from firmware_bridge.errors import BridgeError
 from firmware_bridge.samples import FEATURES_PER_SIDE, Sample
-from firmware_bridge.synthetic import CELL_AREA, make_clip, make_dataset, dataset_seed
+from firmware_bridge.synthetic import CELL_AREA, dataset_seed, make_clip, make_dataset
 
 G = 9.81
 ACC = {"L": slice(16, 19), "R": slice(41, 44)}
@@ -49,7 +49,7 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 @pytest.fixture(scope="module")
 def mixed():
     """A noise-free clip crossing every kind of segment."""
-    segs = [("walk", 5.0), ("turn", 4.0), ("stop", 1.5), ("jog", 5.0), ("side_step", 3.0), ("stand", 2.5)]
+    segs = [("walk", 5.0), ("turn", 4.0), ("stop", 2.2), ("jog", 5.0), ("side_step", 3.0), ("stand", 2.5)]
     return make_clip(seed=11, segments=segs, noise=False)
 
 
@@ -120,6 +120,10 @@ def test_bones_are_rigid_and_feet_stay_above_the_floor(mixed):
             assert length.std() < 2e-4, gait.JOINT_NAMES[child]
     assert j[:, list(gait.TOES), 1].min() > 0.005
     assert j[:, list(gait.ANKLES), 1].min() > 0.05
+    # The legs never cross, side steps included: the left ankle stays on the body's left.
+    left = j[:, 1] - j[:, 5]
+    left /= np.linalg.norm(left, axis=-1, keepdims=True)
+    assert np.einsum("ni,ni->n", j[:, 3] - j[:, 7], left).min() > 0.03
 
 
 def test_stance_feet_do_not_slide_and_swing_feet_move(mixed):
@@ -136,9 +140,10 @@ def test_stance_feet_do_not_slide_and_swing_feet_move(mixed):
                 middle = slice(start + n // 4, start + n // 2)
                 # Foot flat (after the heel roll, before the heel rises): the whole foot is still.
                 assert v_ankle[middle].max() < 0.03 and v_toe[middle].max() < 0.03
-            # Push-off: the heel rises about the planted ball, so the toe joint barely moves.
+            # Push-off: the heel rises about the planted ball: the ankle lifts, the toe joint
+            # (just above the ball) hardly moves.
             late = slice(stop - (stop - start) // 4, stop - 1)
-            assert v_toe[late].max() < 0.15
+            assert np.all(v_toe[late] <= 0.2 * v_ankle[late] + 0.01) and v_ankle[late].max() > 0.3
         swing = ~mixed.contact_100[:, f]
         assert v_ankle[swing].max() > 2.0  # jogging swings are fast
     assert stances > 20
@@ -146,7 +151,8 @@ def test_stance_feet_do_not_slide_and_swing_feet_move(mixed):
 
 def test_walking_speed_cadence_and_turning():
     segs = [gait.Segment("walk", 8.0, speed=0.8), gait.Segment("walk", 8.0, speed=1.6),
-            gait.Segment("turn", 8.0, speed=1.0, turn_rate=0.5), gait.Segment("side_step", 6.0, side_speed=0.5)]
+            gait.Segment("turn", 8.0, speed=1.0, turn_rate=0.5),
+            gait.Segment("side_step", 6.0, side_speed=0.5)]
     c = make_clip(seed=2, segments=segs, noise=False, height=1.75)
     root = c.joints[:, 0].astype(np.float64)
     hips = c.joints[:, 1] - c.joints[:, 5]  # right hip -> left hip: the body's left
@@ -170,6 +176,15 @@ def test_walking_speed_cadence_and_turning():
     assert np.dot(move, left) / 3.0 > 0.4 and abs(np.dot(move, [-left[2], 0, left[0]])) < 0.2
 
 
+def test_a_short_stop_plants_both_feet(mixed):
+    in_stop = mixed.segments_100 == "stop"
+    planted = mixed.contact_100.all(axis=1) & in_stop
+    longest = max((b - a for a, b in runs(planted)), default=0)
+    assert longest >= 50  # at least half a second standing still on both feet
+    a, b = max(runs(planted), key=lambda r: r[1] - r[0])
+    assert speed(mixed.joints_100[a:b, 0], 100).max() < 0.1  # only a little sway
+
+
 # ----------------------------------------------------------------------------- pressure and force
 
 
@@ -177,7 +192,7 @@ def test_pressure_rolls_from_heel_to_toes_in_walking_stance(walk):
     c = walk
     area = CELL_AREA * (c.height / 1.75) ** 2
     checked = 0
-    for f, side in enumerate(SIDES):
+    for side in SIDES:
         x = c.insole_100_imu_frame
         for start, stop in runs(x[:, FORCE[side]] > 0):
             if stop - start < 40 or start == 0 or stop == len(x) or c.t_100[start] < 1.0:
@@ -323,7 +338,7 @@ def test_samples_stream_for_the_simulated_device():
     assert [s.seq for s in left[:3]] == [0, 1, 2]
     assert np.all(np.diff([s.t_us for s in left]) == 10_000)
     for n in (0, 57, 199):
-        for k, side in enumerate(SIDES):
+        for k in range(2):
             expect = c.insole_100_imu_frame[n, k * FEATURES_PER_SIDE : (k + 1) * FEATURES_PER_SIDE]
             assert np.array_equal(samples[2 * n + k].features(), expect)
 

@@ -200,8 +200,9 @@ def test_malicious_checkpoint_is_live_and_refused(tmp_path: Path, small_dir: Pat
     for name in ("copy_config.json", "model.pth", "model_trans.pth", "normalizer_default.pth"):
         (victim / name).write_bytes((small_dir / name).read_bytes())
     (victim / "model_prior.pth").write_bytes(bad.read_bytes())
-    with pytest.raises(WeightsError, match="model_prior.pth"):
+    with pytest.raises(WeightsError, match="model_prior.pth") as info:
         ref.load_model_dir(victim)
+    assert via.split(".")[-1] in str(info.value) and "\n" not in str(info.value)
     assert not marker.exists()
     # ... yet it is a real attack: a plain unpickler runs the command.
     torch.load(bad, weights_only=False)
@@ -266,6 +267,11 @@ def test_window_starts_and_the_longer_output(small_dir: Path) -> None:
     assert seq.noise_draws == 4 * (4 + 1)
     np.testing.assert_allclose(seq.global_joints[:, 0], np.cumsum(seq.pred_denormalized[:, :3], axis=0),
                                atol=1e-5)
+    flat = ref.reconstruct_sequence(models, insole, seed=3, steps=4, vertical_th=True).pred_normalized
+    small = np.abs(seq.pred_normalized[:, 1]) < 5.0
+    assert small.any()
+    np.testing.assert_array_equal(flat[:, 1], np.where(small, 0.0, seq.pred_normalized[:, 1]))
+    np.testing.assert_array_equal(np.delete(flat, 1, axis=1), np.delete(seq.pred_normalized, 1, axis=1))
     with pytest.raises(WeightsError, match="frames"):
         ref.reconstruct_sequence(models, insole[:19])
 

@@ -477,8 +477,13 @@ def _load_state_dict(net: nn.Module, path: Path) -> None:
 
 
 def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0] if text else ''}"
+    """One line of a torch error; for a refused pickle, the line naming the global."""
+    lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
+    refused = [line for line in lines if "GLOBAL" in line]
+    if refused:
+        # e.g. "Unsupported global: GLOBAL eval was not an allowed global by default." -> its first sentence
+        return "refused: " + refused[0].split("WeightsUnpickler error: ")[-1].split(". ")[0]
+    return f"{type(exc).__name__}: {lines[0] if lines else ''}"
 
 
 def _tensor(x: ArrayLike) -> torch.Tensor:

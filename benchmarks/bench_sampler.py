@@ -1,0 +1,7 @@
+"""Sampler benchmark (issue 3): the same as `s2m bench`; run `python benchmarks/bench_sampler.py --help`."""
+import sys
+
+from s2m_embedded.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["bench", *sys.argv[1:]]))

@@ -1,0 +1,142 @@
+"""`s2m bench`: sampler speed at the authors' config, against the PyTorch reference when installed.
+
+Figures: ms per denoising step and seconds per live window (one window, B = 1), the live
+real-time factor (window time against the 1.67 s a 50-frame hop lasts at 30 Hz; below 1 keeps
+up), offline throughput on a 60 s sequence (seconds of motion per second), and this process's
+peak RSS. The torch side runs in a subprocess (`weights_tools.torch_baseline`) on the same
+cores, so this process never imports torch.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Dict, List
+
+import numpy as np
+
+from . import bundle
+from .model import load_model
+from .sequence import WindowPlan, _Sampler, reconstruct
+
+AUTHORS_CONFIG = {
+    "input_dim": 50, "input_T": 100, "output_dim": 66, "hidden_dim": 256, "num_layers": 2,
+    "transformer_n_heads": 4, "transformer_d_ff": 512, "diffusion_T": 200, "prediction_mode": "x0",
+    "p_uncond": 0.2, "model_type": "transformer", "normalizer": "default",
+}
+
+
+def random_bundle(path: Path, config: Dict[str, Any], seed: int = 0) -> Path:
+    """A bundle of random weights (speed does not depend on the values)."""
+    rng = np.random.default_rng(seed)
+    arrays = {net: {k: (rng.standard_normal(s) * 0.05).astype(np.float32) for k, s in shapes.items()}
+              for net, shapes in bundle.expected_shapes(config).items()}
+    for net in arrays:
+        for k in arrays[net]:
+            if ".norm" in k and k.endswith("weight"):
+                arrays[net][k] += 1.0
+    norm = {k: ([0.0] * n if "mean" in k else [1.0] * n) for k, n in bundle.NORMALIZER_FIELDS.items()}
+    bundle.write(path, {"config": config, "normalizer": {**norm, "id": 0}, "normalizer_id": 0, "sources": {}}, arrays)
+    return path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", help="bundle to time (default: random weights at the authors' config)")
+    p.add_argument("--steps", default="200,50,20,10", help="step counts, comma separated")
+    p.add_argument("--offline-seconds", type=float, default=60.0, help="length of the offline sequence")
+    p.add_argument("--offline-steps", default=None, help="step counts for offline runs (default: --steps)")
+    p.add_argument("--torch-offline-steps", default="200", help="step counts of the torch offline loop")
+    p.add_argument("--no-torch", action="store_true", help="skip the PyTorch baseline")
+    p.add_argument("--threads", type=int, default=None, help="threads (default: all cores)")
+    p.add_argument("--json", help="also write the figures to this JSON file")
+
+
+def _time_window(model, steps: int, c: np.ndarray, repeats: int) -> float:
+    core = _Sampler(model, steps, "ddpm", 1.0, _noise(model))
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        core.run([WindowPlan(0, 0, 0)], c, None)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _noise(model):
+    from .noise import SeededNoise
+    return SeededNoise(0, (model.window, 63))
+
+
+def run(args: argparse.Namespace) -> int:
+    steps_list = [int(s) for s in args.steps.split(",") if s]
+    offline_steps = [int(s) for s in (args.offline_steps or args.steps).split(",") if s]
+    threads = args.threads or os.cpu_count() or 1
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(args.model) if args.model else random_bundle(Path(tmp) / "bench.s2m.npz", AUTHORS_CONFIG)
+        model = load_model(path, threads=threads)
+    cfg = model.config
+    W, hop_s = model.window, model.window / 2 / 30.0
+    rng = np.random.default_rng(0)
+    c = rng.standard_normal((1, W, 50)).astype(np.float32)
+    _time_window(model, 3, c, 1)  # warm-up: thread pool, BLAS buffers
+    res: Dict[str, Any] = {"config": {k: cfg[k] for k in bundle.REQUIRED_CONFIG}, "threads": threads,
+                           "live": {}, "offline": {}}
+    print(f"s2m bench: d={cfg['hidden_dim']} layers={cfg['num_layers']} W={W} T={cfg['diffusion_T']}, "
+          f"{threads} threads, numpy {np.__version__}", flush=True)
+    for steps in steps_list:
+        s = _time_window(model, steps, c, 2 if steps <= 50 else 1)
+        res["live"][str(steps)] = {"s_per_window": s, "ms_per_step": s / steps * 1e3, "rtf": s / hop_s}
+        print(f"  live    {steps:>4} steps: {s / steps * 1e3:7.2f} ms/step  {s:6.3f} s/window  "
+              f"real-time factor {s / hop_s:5.2f} (hop {hop_s:.2f} s)", flush=True)
+    n = int(round(args.offline_seconds * 30))
+    n = W + ((n - W) // (W // 2)) * (W // 2)  # same frames as the torch loop (which needs the hop grid)
+    raw = (model.normalizer.insoles_mean + model.normalizer.insoles_std
+           * rng.standard_normal((n, 50))).astype(np.float32)
+    for steps in offline_steps:
+        t0 = time.perf_counter()
+        reconstruct(model, raw, steps=steps)
+        dt = time.perf_counter() - t0
+        res["offline"][str(steps)] = {"frames": n, "seconds": dt, "motion_s_per_s": n / 30 / dt}
+        print(f"  offline {steps:>4} steps: {n / 30:.1f} s of motion in {dt:6.2f} s = "
+              f"{n / 30 / dt:6.2f} s of motion per s", flush=True)
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    res["peak_rss_mb"] = rss_mb
+    print(f"  peak RSS {rss_mb:.0f} MB", flush=True)
+    if not args.no_torch:
+        _torch_side(res, cfg, steps_list, args, threads)
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+def _torch_side(res: Dict[str, Any], cfg: Dict[str, Any], steps_list: List[int], args: argparse.Namespace,
+                threads: int) -> None:
+    if importlib.util.find_spec("torch") is None:
+        print("  (torch not installed: no PyTorch baseline; pip install 's2m-embedded[parity]')")
+        return
+    print("  PyTorch reference, authors' sequential loop, same cores ...", flush=True)
+    cmd = [sys.executable, "-m", "weights_tools.torch_baseline", "--config", json.dumps(cfg),
+           "--steps", ",".join(map(str, steps_list)), "--offline-steps", args.torch_offline_steps,
+           "--offline-seconds", str(args.offline_seconds), "--threads", str(threads)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        print(f"  torch baseline failed: {proc.stderr.strip().splitlines()[-1:]}")
+        return
+    tb = json.loads(proc.stdout.strip().splitlines()[-1])
+    res["torch"] = tb
+    for steps, v in tb["live"].items():
+        ours = res["live"].get(steps)
+        ratio = v["ms_per_step"] / ours["ms_per_step"] if ours else float("nan")
+        print(f"  torch live    {steps:>4} steps: {v['ms_per_step']:7.2f} ms/step  {v['s_per_window']:6.3f} s/window"
+              f"  -> numpy is {ratio:.2f}x faster")
+    for steps, v in tb["offline"].items():
+        ours = res["offline"].get(steps)
+        ratio = ours["motion_s_per_s"] / v["motion_s_per_s"] if ours else float("nan")
+        print(f"  torch offline {steps:>4} steps: {v['seconds']:6.2f} s = {v['motion_s_per_s']:6.2f} s of motion "
+              f"per s  -> numpy is {ratio:.2f}x faster")

@@ -1,0 +1,301 @@
+"""Pose files: `.npz`, `.jsonl` and `.bvh`, chosen by extension; whole-clip and streaming writers.
+
+Every file appears complete or not at all. A whole-clip writer writes a temporary file beside the
+target and renames it over the target (atomic on POSIX). The streaming writer of `s2m run` appends
+to `OUT.partial` files while the session runs and renames/converts them on `close()`: a session that
+is killed leaves `*.partial` files, never a truncated `OUT`.
+
+- `.npz` (numpy, no pickles): `global_joints` [F, 22, 3], `root` [F, 3], `relative_joints` [F, 21, 3]
+  (metres, Y up, world orientation), `poses_normalized` [F, 66] (model units), `insole` [F, 50]
+  (the model's input frames, world-frame acceleration) when known, `flags` [F] uint32, `t` [F] float64
+  seconds, `fps` (scalar), `joint_names` [22], `config` (JSON text: model, sampler, source, ...) and,
+  with ground truth, `metrics` (JSON text, cm). `s2m replay OUT.npz` reconstructs it again.
+- `.jsonl`: one pose a line, {"frame": i, "t": s, "flags": f, "root": [x, y, z], "joints": [[x, y, z] x 22]}
+  (metres, 6 decimals), the same fields as `s2m tail` prints (with "frame" for "seq").
+- `.bvh`: `bvh.write_bvh` on the UnderPressure skeleton or `--skeleton`, feet on the floor.
+
+Pose flags (`flags`, also the ring records' flags): bit 0 an insole frame was interpolated across
+lost samples, bit 1 an insole was silent and its last features were held (session_file.GapFiller),
+bit 2 the first pose after `s2m run` changed the number of sampler steps (a seam).
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Dict, Iterator, List, Optional, Sequence, TextIO, Union
+
+import numpy as np
+
+from .bvh import write_bvh
+from .errors import S2MError
+from .sequence import Motion
+from .skeleton import JOINT_NAMES, Skeleton
+
+F32 = np.float32
+KINDS = ("bvh", "npz", "jsonl")
+PARTIAL_SUFFIX = ".partial"
+JSON_DECIMALS = 6  # 1 µm: below float32's resolution at a few metres
+
+FLAG_INPUT_FILLED = 1
+FLAG_INPUT_HELD = 2
+FLAG_STEPS_CHANGED = 4
+
+SkeletonArg = Union[Skeleton, str, "os.PathLike[str]", None]
+
+# One pose of the streaming spool: everything the final files need, fixed size, so a spool cut
+# short by a crash still reads back as whole records.
+SPOOL_DTYPE = np.dtype([
+    ("joints", "<f4", (22, 3)), ("root", "<f4", (3,)), ("relative", "<f4", (21, 3)),
+    ("normalized", "<f4", (66,)), ("insole", "<f4", (50,)), ("flags", "<u4"), ("t", "<f8"),
+])
+
+
+def output_kind(path: Union[str, Path]) -> str:
+    """'bvh', 'npz' or 'jsonl' from the file name, or S2MError."""
+    suffix = Path(path).suffix.lower().lstrip(".")
+    if suffix not in KINDS:
+        raise S2MError(f"-o {path}: unknown output type {Path(path).suffix or '(no extension)'!r}; "
+                       f"name the file .bvh, .npz or .jsonl")
+    return suffix
+
+
+def check_outputs(paths: Sequence[Union[str, Path]]) -> List[Path]:
+    """Validate output paths before any work is done: known extension, existing folder, no repeats."""
+    out: List[Path] = []
+    for p in paths:
+        path = Path(p)
+        output_kind(path)
+        folder = path.parent if str(path.parent) else Path(".")
+        if not folder.is_dir():
+            raise S2MError(f"-o {path}: folder {folder} does not exist; create it first")
+        if path.is_dir():
+            raise S2MError(f"-o {path}: is a folder; give a file name ending in .bvh, .npz or .jsonl")
+        if any(path.resolve() == q.resolve() for q in out):
+            raise S2MError(f"-o {path}: given twice")
+        out.append(path)
+    return out
+
+
+@contextlib.contextmanager
+def atomic_file(path: Path, mode: str = "wb") -> Iterator[Any]:
+    """A temporary file beside `path`, renamed over it when the block succeeds, removed if it fails."""
+    folder = path.parent if str(path.parent) else Path(".")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    except OSError as e:
+        raise S2MError(f"{path}: cannot write ({e.strerror}); check that the folder is writable") from None
+    try:
+        text = "b" not in mode
+        with os.fdopen(fd, mode, **({"encoding": "utf-8", "newline": "\n"} if text else {})) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def _frame_times(n: int, fps: float, start: int = 0) -> np.ndarray:
+    return (np.arange(start, start + n, dtype=np.float64)) / fps
+
+
+def _flags_or_zero(flags: Optional[np.ndarray], n: int) -> np.ndarray:
+    if flags is None:
+        return np.zeros(n, np.uint32)
+    f = np.asarray(flags, np.uint32)
+    if f.shape != (n,):
+        raise S2MError(f"flags have shape {list(f.shape)}, [{n}] expected")
+    return f
+
+
+def npz_arrays(motion: Motion, *, config: Dict[str, Any], insole: Optional[np.ndarray] = None,
+               flags: Optional[np.ndarray] = None, t: Optional[np.ndarray] = None,
+               metrics: Optional[Dict[str, float]] = None) -> Dict[str, np.ndarray]:
+    """The arrays of a pose `.npz` (module docstring)."""
+    n = len(motion)
+    arrays: Dict[str, np.ndarray] = {
+        "global_joints": np.asarray(motion.global_joints, F32),
+        "root": np.asarray(motion.root, F32),
+        "relative_joints": np.asarray(motion.relative_joints, F32),
+        "poses_normalized": np.asarray(motion.poses_normalized, F32),
+        "flags": _flags_or_zero(flags, n),
+        "t": _frame_times(n, motion.fps, motion.start) if t is None else np.asarray(t, np.float64),
+        "fps": np.asarray(motion.fps, np.float64),
+        "joint_names": np.asarray(JOINT_NAMES),
+        "config": np.asarray(json.dumps(config, sort_keys=True, default=str)),
+    }
+    if insole is not None:
+        arrays["insole"] = np.asarray(insole, F32)
+    if metrics is not None:
+        arrays["metrics"] = np.asarray(json.dumps(metrics, sort_keys=True))
+    return arrays
+
+
+def write_npz(path: Union[str, Path], motion: Motion, *, config: Dict[str, Any],
+              insole: Optional[np.ndarray] = None, flags: Optional[np.ndarray] = None,
+              t: Optional[np.ndarray] = None, metrics: Optional[Dict[str, float]] = None) -> None:
+    """Write a pose `.npz` atomically."""
+    arrays = npz_arrays(motion, config=config, insole=insole, flags=flags, t=t, metrics=metrics)
+    with atomic_file(Path(path), "wb") as f:
+        np.savez(f, **arrays)
+
+
+def jsonl_lines(joints: np.ndarray, root: np.ndarray, flags: np.ndarray, t: np.ndarray,
+                first_frame: int = 0) -> List[str]:
+    """One JSON line (with its newline) per pose.  joints [n, 22, 3], root [n, 3], flags [n], t [n]."""
+    # float32 -> float64 before rounding, so 0.123456 prints as such and not as 0.12345600128173828
+    j = np.round(np.asarray(joints, np.float64), JSON_DECIMALS).tolist()
+    r = np.round(np.asarray(root, np.float64), JSON_DECIMALS).tolist()
+    return [json.dumps({"frame": first_frame + i, "t": round(float(ti), 6), "flags": int(fi), "root": ri,
+                        "joints": ji}, separators=(",", ":")) + "\n"
+            for i, (ji, ri, fi, ti) in enumerate(zip(j, r, np.asarray(flags).tolist(), np.asarray(t).tolist()))]
+
+
+def write_jsonl(path: Union[str, Path], motion: Motion, *, flags: Optional[np.ndarray] = None,
+                t: Optional[np.ndarray] = None) -> None:
+    """Write poses as JSON lines atomically."""
+    n = len(motion)
+    times = _frame_times(n, motion.fps, motion.start) if t is None else t
+    lines = jsonl_lines(motion.global_joints, motion.root, _flags_or_zero(flags, n), times, motion.start)
+    with atomic_file(Path(path), "w") as f:
+        f.writelines(lines)
+
+
+def write_outputs(paths: Sequence[Union[str, Path]], motion: Motion, *, config: Dict[str, Any],
+                  insole: Optional[np.ndarray] = None, flags: Optional[np.ndarray] = None,
+                  t: Optional[np.ndarray] = None, skeleton: SkeletonArg = None,
+                  metrics: Optional[Dict[str, float]] = None) -> List[Path]:
+    """Write `motion` to every path, the format chosen by its extension; returns the paths."""
+    written = []
+    for p in paths:
+        path = Path(p)
+        kind = output_kind(path)
+        if kind == "npz":
+            write_npz(path, motion, config=config, insole=insole, flags=flags, t=t, metrics=metrics)
+        elif kind == "jsonl":
+            write_jsonl(path, motion, flags=flags, t=t)
+        else:
+            write_bvh(path, motion.global_joints, fps=motion.fps, skeleton=skeleton)
+        written.append(path)
+    return written
+
+
+class StreamingOutputs:
+    """The files of a live session: poses are appended as they come, the files finalised on close().
+
+    `.jsonl` outputs are written line by line to `OUT.jsonl.partial`; `.npz` and `.bvh` need the whole
+    clip (a BVH's floor height, an npz's arrays), so their poses go to one binary spool
+    (`FIRST.partial`, records of SPOOL_DTYPE) that close() converts. close() renames or converts
+    every `.partial` into its final name and removes the spool; a killed session leaves only
+    `.partial` files.
+    """
+
+    def __init__(self, paths: Sequence[Union[str, Path]], *, fps: float, config: Dict[str, Any],
+                 skeleton: SkeletonArg = None) -> None:
+        self.paths = check_outputs(paths)
+        self.fps = float(fps)
+        self.config = config
+        self.skeleton = skeleton
+        self.frames = 0
+        self._jsonl: Dict[Path, TextIO] = {}
+        self._spool_path: Optional[Path] = None
+        self._spool: Optional[Any] = None
+        self._closed = False
+        try:
+            for path in self.paths:
+                if output_kind(path) == "jsonl":
+                    self._jsonl[path] = open(_partial(path), "w", encoding="utf-8", newline="\n")
+                elif self._spool is None:
+                    self._spool_path = _partial(path)
+                    self._spool = open(self._spool_path, "wb")
+        except OSError as e:
+            self.abort()
+            raise S2MError(f"cannot create output file ({e}); check that the folder is writable") from None
+
+    def append(self, motion: Motion, *, flags: np.ndarray, t: np.ndarray, insole: np.ndarray) -> None:
+        """Add poses (a Motion of n frames, with their flags [n], times [n] and insole frames [n, 50])."""
+        n = len(motion)
+        if n == 0:
+            return
+        if self._jsonl:
+            lines = jsonl_lines(motion.global_joints, motion.root, flags, t, self.frames)
+            for f in self._jsonl.values():
+                f.writelines(lines)
+        if self._spool is not None:
+            rec = np.zeros(n, SPOOL_DTYPE)
+            rec["joints"], rec["root"] = motion.global_joints, motion.root
+            rec["relative"], rec["normalized"] = motion.relative_joints, motion.poses_normalized
+            rec["insole"], rec["flags"], rec["t"] = insole, flags, t
+            self._spool.write(rec.tobytes())
+        self.frames += n
+
+    def flush(self) -> None:
+        """Push what was appended to the OS (called about once a second: a crash loses little)."""
+        for f in list(self._jsonl.values()) + ([self._spool] if self._spool is not None else []):
+            f.flush()
+
+    def close(self) -> List[Path]:
+        """Finalise every output; returns the files written (none when no pose was appended)."""
+        if self._closed:
+            return []
+        self._closed = True
+        written: List[Path] = []
+        for path, f in self._jsonl.items():
+            f.flush()
+            os.fsync(f.fileno())
+            f.close()
+            if self.frames:
+                os.replace(_partial(path), path)
+                written.append(path)
+            else:
+                os.unlink(_partial(path))
+        self._jsonl = {}
+        if self._spool is not None:
+            self._spool.close()
+            self._spool = None
+            written += self._convert_spool()
+        return sorted(written, key=self.paths.index)
+
+    def abort(self) -> None:
+        """Close the files without finalising: what was written stays in the `.partial` files."""
+        self._closed = True
+        for f in list(self._jsonl.values()) + ([self._spool] if self._spool is not None else []):
+            with contextlib.suppress(OSError):
+                f.close()
+        self._jsonl, self._spool = {}, None
+
+    def _convert_spool(self) -> List[Path]:
+        assert self._spool_path is not None
+        rec = read_spool(self._spool_path)
+        written: List[Path] = []
+        if len(rec):
+            motion = Motion(rec["joints"], rec["root"], rec["relative"], rec["normalized"], fps=self.fps)
+            for path in self.paths:
+                kind = output_kind(path)
+                if kind == "npz":
+                    write_npz(path, motion, config=self.config, insole=rec["insole"], flags=rec["flags"],
+                              t=rec["t"])
+                elif kind == "bvh":
+                    write_bvh(path, motion.global_joints, fps=self.fps, skeleton=self.skeleton)
+                else:
+                    continue
+                written.append(path)
+        os.unlink(self._spool_path)
+        return written
+
+
+def _partial(path: Path) -> Path:
+    return path.with_name(path.name + PARTIAL_SUFFIX)
+
+
+def read_spool(path: Union[str, Path]) -> np.ndarray:
+    """The whole records of a streaming spool (a crash may have cut the last one)."""
+    data = Path(path).read_bytes()
+    whole = len(data) - len(data) % SPOOL_DTYPE.itemsize
+    return np.frombuffer(data[:whole], SPOOL_DTYPE).copy()

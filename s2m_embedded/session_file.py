@@ -1,0 +1,343 @@
+"""The raw input of a live session (`s2m run --record FILE`), and how raw samples become model frames.
+
+Format. A session recording is a Moticon OpenGo-style text export, so every tool that reads those
+reads it: `s2m replay FILE`, `s2m simulate FILE` (replays it as a device), `read_opengo`, a
+spreadsheet. UTF-8, tab separated:
+
+    # s2m session: 1                       <- marks the file as a session recording (format version)
+    # Recorded by: s2m run 0.1.0
+    # Start time: 2025-01-31T10:22:31+01:00
+    # Port: /dev/ttyACM0                   (and "Port right", "Clock", "Gain", "Model", "Steps", ...)
+    # time<TAB>left pressure 1[N/cm²] ... right center of pressure Y[-0.5...+0.5]<TAB>left sequence<TAB>right sequence
+    12.340000<TAB>...25 left cells...<TAB>...25 right cells...<TAB>1234<TAB>1234
+    ...
+    # End: complete, 3369 samples
+
+One row per sample time (seconds with 6 decimals = the samples' exact microseconds), rows in
+increasing time; a side without a sample at that time has empty cells. Values are the samples as
+the source delivered them (acceleration in the insole's IMU frame, g), printed with 9 significant
+digits so every float32 reads back bit for bit; the last two columns are the device sequence
+numbers (OpenGo readers keep them as extra columns). The recorder holds rows back for `reorder_s`
+(1 s) so two ports whose samples arrive slightly out of order still give increasing rows.
+
+Complete or partial. While recording, the file is `FILE.partial`; `close()` writes the `# End:`
+line and renames it to FILE. A session that was killed leaves `FILE.partial` without the end
+line: `read_session` reads it (dropping a cut last line) and says it is partial.
+
+Frames. `FramePipeline` (live) and `session_frames` (replay) turn samples into the model's 30 Hz
+frames the same way: IMU frame -> world frame (firmware_bridge.imu_frame) -> resampling
+(firmware_bridge.resample) -> `GapFiller`; the streaming and batch forms of each step give the same
+numbers, so a replay of a recording reproduces the live session's input frame for frame.
+"""
+from __future__ import annotations
+
+import heapq
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, NamedTuple, Optional, Sequence, TextIO, Tuple, Union
+
+import numpy as np
+
+from firmware_bridge.imu_frame import DEFAULT_GAIN, WorldFrameStream, samples_to_world
+from firmware_bridge.opengo import Recording, read_opengo
+from firmware_bridge.resample import Flag, FrameAssembler, Resampled, resample_samples
+from firmware_bridge.samples import FEATURES, FEATURES_PER_SIDE, SIDES, Sample, side_offset
+
+from .errors import S2MError
+from .outputs import FLAG_INPUT_FILLED, FLAG_INPUT_HELD, PARTIAL_SUFFIX
+
+FORMAT_KEY = "s2m session"
+FORMAT_VERSION = 1
+END_PREFIX = "# End:"
+FRAME_RATE = 30.0
+MAX_GAP_S = 0.2  # resampling: a side silent for longer is MISSING (see firmware_bridge.resample)
+REORDER_S = 1.0
+
+_SIDE_WORD = {"L": "left", "R": "right"}
+_QUANTITIES = ([f"pressure {i}[N/cm²]" for i in range(1, 17)]
+               + [f"acceleration {a}[g]" for a in "XYZ"]
+               + [f"angular {a}[dps]" for a in "XYZ"]
+               + ["total force[N]"]
+               + [f"center of pressure {a}[-0.5...+0.5]" for a in "XY"])
+FEATURE_COLUMNS: Tuple[str, ...] = tuple(f"{_SIDE_WORD[s]} {q}" for s in SIDES for q in _QUANTITIES)
+SEQ_COLUMNS: Tuple[str, ...] = ("left sequence", "right sequence")
+_CELLS = "\t".join(["%.9g"] * FEATURES_PER_SIDE)  # 9 significant digits: float32 round trip
+_EMPTY_SIDE = "\t" * (FEATURES_PER_SIDE - 1)
+
+
+def _time_text(t_us: int) -> str:
+    """Exact microseconds as seconds: 12340000 -> '12.340000'."""
+    sign = "-" if t_us < 0 else ""
+    return f"{sign}{abs(t_us) // 1_000_000}.{abs(t_us) % 1_000_000:06d}"
+
+
+def _side_cells(sample: Optional[Sample]) -> str:
+    return _EMPTY_SIDE if sample is None else _CELLS % tuple(sample.features().tolist())
+
+
+def format_row(t_us: int, left: Optional[Sample], right: Optional[Sample]) -> str:
+    seqs = "\t".join("" if s is None else str(int(s.seq)) for s in (left, right))
+    return f"{_time_text(t_us)}\t{_side_cells(left)}\t{_side_cells(right)}\t{seqs}\n"
+
+
+class SessionRecorder:
+    """Writes the samples of a live session to `path` (as `path.partial` until close)."""
+
+    def __init__(self, path: Union[str, Path], meta: Dict[str, str], reorder_s: float = REORDER_S) -> None:
+        self.path = Path(path)
+        self.partial = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
+        self.reorder_us = int(round(reorder_s * 1e6))
+        self.samples = 0  # written or waiting to be
+        self.refused = 0  # too late to keep the rows in time order, or a second sample of a side at one time
+        self._rows: Dict[int, List[Optional[Sample]]] = {}
+        self._times: List[int] = []  # heap of the pending rows' times
+        self._newest_us: Optional[int] = None
+        self._written_upto_us: Optional[int] = None
+        try:
+            self._file: Optional[TextIO] = open(self.partial, "w", encoding="utf-8", newline="\n")
+        except OSError as e:
+            raise S2MError(f"--record {self.path}: cannot create {self.partial} ({e.strerror}); "
+                           "check that the folder exists and is writable") from None
+        header = {FORMAT_KEY: str(FORMAT_VERSION), **meta}
+        for key, value in header.items():
+            self._file.write(f"# {key}: {' '.join(str(value).split())}\n")
+        self._file.write("# time\t" + "\t".join(FEATURE_COLUMNS + SEQ_COLUMNS) + "\n")
+
+    def add(self, sample: Sample) -> bool:
+        """Record one sample; False (and not recorded) if it cannot be placed in time order."""
+        t = int(sample.t_us)
+        if self._written_upto_us is not None and t <= self._written_upto_us:
+            self.refused += 1
+            return False
+        row = self._rows.get(t)
+        if row is None:
+            row = self._rows[t] = [None, None]
+            heapq.heappush(self._times, t)
+        column = SIDES.index(sample.side)
+        if row[column] is not None:
+            self.refused += 1
+            return False
+        row[column] = sample
+        self.samples += 1
+        self._newest_us = t if self._newest_us is None else max(self._newest_us, t)
+        self._write_rows(self._newest_us - self.reorder_us)
+        return True
+
+    def _write_rows(self, upto_us: Optional[int]) -> None:
+        assert self._file is not None
+        while self._times and (upto_us is None or self._times[0] <= upto_us):
+            t = heapq.heappop(self._times)
+            left, right = self._rows.pop(t)
+            self._file.write(format_row(t, left, right))
+            self._written_upto_us = t
+
+    def flush(self) -> None:
+        """Hand the rows written so far to the OS (a crash then loses at most `reorder_s` more)."""
+        if self._file is not None:
+            self._file.flush()
+
+    def close(self) -> Path:
+        """Write the pending rows and the end line, rename to the final name; returns it."""
+        if self._file is None:
+            return self.path
+        self._write_rows(None)
+        self._file.write(f"{END_PREFIX} complete, {self.samples} samples\n")
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        self._file = None
+        os.replace(self.partial, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        """Stop without finalising: the rows written so far stay in the `.partial` file."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+# ---- reading -----------------------------------------------------------------------------------
+
+@dataclass
+class SessionRecording:
+    """A session recording read back: its header and its samples in time order."""
+
+    path: Path
+    meta: Dict[str, str]
+    samples: List[Sample]
+    complete: bool  # False for a `.partial` file of a session that did not end cleanly
+
+    @property
+    def gain(self) -> float:
+        try:
+            return float(self.meta.get("Gain", DEFAULT_GAIN))
+        except ValueError:
+            raise S2MError(f"{self.path}: header 'Gain: {self.meta['Gain']}' is not a number") from None
+
+
+def is_session(meta: Dict[str, str]) -> bool:
+    return FORMAT_KEY in meta
+
+
+def _tail_state(path: Path) -> Tuple[bool, bool]:
+    """(ends with a newline, has the end line): read from the file's last bytes only."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        f.seek(max(0, size - 4096))
+        tail = f.read()
+    lines = tail.decode("utf-8", "replace").splitlines()
+    return tail.endswith(b"\n"), bool(lines) and lines[-1].startswith(END_PREFIX)
+
+
+def _read_recording(path: Path, cut_last_line: bool) -> Recording:
+    if not cut_last_line:
+        return read_opengo(path, trim=False)
+    data = path.read_bytes()
+    with tempfile.TemporaryDirectory() as tmp:
+        whole = Path(tmp) / path.name
+        whole.write_bytes(data[: data.rfind(b"\n") + 1])
+        recording = read_opengo(whole, trim=False)
+    recording.source = str(path)
+    return recording
+
+
+def recording_samples(recording: Recording) -> List[Sample]:
+    """The real samples of a recording in time order (left first at equal times), with the device
+    sequence numbers of the `left/right sequence` columns where the file has them."""
+    seq_columns = {s: recording.extra.get(name) for s, name in zip(SIDES, SEQ_COLUMNS)}
+    derived = recording.sequence
+    t_us = recording.t_us
+    out: List[Sample] = []
+    for i in range(len(t_us)):
+        for column, side in enumerate(SIDES):
+            if not recording.valid[i, column]:
+                continue
+            seqs = seq_columns[side]
+            seq = int(seqs[i]) if seqs is not None and math.isfinite(seqs[i]) else int(derived[i])
+            v = recording.raw[i, side_offset(side):side_offset(side) + FEATURES_PER_SIDE]  # [25]
+            out.append(Sample(side, seq & 0xFFFF, int(t_us[i]), v[0:16].copy(), v[16:19].copy(),
+                              v[19:22].copy(), float(v[22]), v[23:25].copy()))
+    return out
+
+
+def read_session(path: Union[str, Path]) -> SessionRecording:
+    """Read a session recording (complete, or the `.partial` of a session that was killed)."""
+    path = Path(path)
+    if not path.is_file():
+        raise S2MError(f"{path}: no such recording")
+    newline_end, has_end = _tail_state(path)
+    recording = _read_recording(path, cut_last_line=not newline_end)
+    if not is_session(recording.meta):
+        raise S2MError(f"{path}: not an s2m session recording (no '# {FORMAT_KEY}:' header line)")
+    version = recording.meta[FORMAT_KEY]
+    if version != str(FORMAT_VERSION):
+        raise S2MError(f"{path}: session format version {version}, this runtime reads {FORMAT_VERSION}: "
+                       "replay it with the s2m version that recorded it")
+    return SessionRecording(path, recording.meta, recording_samples(recording), complete=has_end)
+
+
+# ---- samples -> model frames -------------------------------------------------------------------
+
+class ModelFrame(NamedTuple):
+    """One frame for the model: time (source clock, s), 50 features (world frame), pose flags."""
+
+    t_s: float
+    features: np.ndarray  # [50] float32
+    flags: int  # FLAG_INPUT_FILLED | FLAG_INPUT_HELD
+
+
+class GapFiller:
+    """Resampled frames -> frames the model accepts (it refuses NaN).
+
+    A side that is MISSING (silent for longer than max_gap_s) gets its last real features held,
+    and the pose is flagged FLAG_INPUT_HELD; frames before both sides have had a real frame are
+    dropped (there is nothing to hold yet). A FILLED side (interpolated across lost samples) only
+    sets FLAG_INPUT_FILLED.
+    """
+
+    def __init__(self) -> None:
+        self._last: List[Optional[np.ndarray]] = [None, None]
+        self.dropped = 0  # leading frames without both sides
+        self.held = 0  # frames with a side held
+
+    def push(self, t_s: float, features: np.ndarray, flags: Sequence[int]) -> Optional[ModelFrame]:
+        out = np.array(features, np.float32)  # [50]
+        pose_flags = 0
+        for column, side in enumerate(SIDES):
+            block = slice(side_offset(side), side_offset(side) + FEATURES_PER_SIDE)
+            if int(flags[column]) == Flag.MISSING or not np.isfinite(out[block]).all():
+                if self._last[column] is None:
+                    pose_flags = -1
+                    continue
+                out[block] = self._last[column]
+                pose_flags |= FLAG_INPUT_HELD
+            else:
+                self._last[column] = out[block].copy()
+                if int(flags[column]) == Flag.FILLED:
+                    pose_flags |= FLAG_INPUT_FILLED
+        if pose_flags < 0 or any(last is None for last in self._last):
+            self.dropped += 1
+            return None
+        self.held += bool(pose_flags & FLAG_INPUT_HELD)
+        return ModelFrame(float(t_s), out, pose_flags)
+
+
+@dataclass
+class FrameTable:
+    """A whole sequence of model frames (the batch form of a list of ModelFrame)."""
+
+    t_s: np.ndarray  # [F] float64
+    features: np.ndarray  # [F, 50] float32
+    flags: np.ndarray  # [F] uint32
+    dropped: int = 0
+    held: int = 0
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+
+def fill_gaps(resampled: Resampled) -> FrameTable:
+    """GapFiller over a whole resampled sequence."""
+    filler = GapFiller()
+    frames = [f for f in (filler.push(t, x, fl) for t, x, fl in
+                          zip(resampled.t_s, resampled.features, resampled.flags)) if f is not None]
+    if not frames:
+        return FrameTable(np.zeros(0), np.zeros((0, FEATURES), np.float32), np.zeros(0, np.uint32),
+                          filler.dropped, filler.held)
+    return FrameTable(np.array([f.t_s for f in frames]), np.stack([f.features for f in frames]),
+                      np.array([f.flags for f in frames], np.uint32), filler.dropped, filler.held)
+
+
+def session_frames(samples: Sequence[Sample], gain: float = DEFAULT_GAIN) -> FrameTable:
+    """Model frames of recorded samples: exactly what FramePipeline gave live for the same samples."""
+    world = samples_to_world(samples, gain=gain)
+    return fill_gaps(resample_samples(world, FRAME_RATE, MAX_GAP_S))
+
+
+class FramePipeline:
+    """Live samples (IMU frame) -> model frames: world frame, 30 Hz resampling, gap filling."""
+
+    def __init__(self, gain: float = DEFAULT_GAIN) -> None:
+        self.world = WorldFrameStream(gain=gain)
+        self.assembler = FrameAssembler(rate=FRAME_RATE, max_gap_s=MAX_GAP_S)
+        self.filler = GapFiller()
+
+    def push(self, sample: Sample) -> List[ModelFrame]:
+        out: List[ModelFrame] = []
+        for converted in self.world.push(sample):
+            out += self._frames(self.assembler.push(converted))
+        return out
+
+    def flush(self) -> List[ModelFrame]:
+        """End of the stream: the samples still held for calibration, then the last frames."""
+        out: List[ModelFrame] = []
+        for converted in self.world.flush():
+            out += self._frames(self.assembler.push(converted))
+        return out + self._frames(self.assembler.flush())
+
+    def _frames(self, frames: list) -> List[ModelFrame]:
+        made = (self.filler.push(f.t_s, f.features, f.flags) for f in frames)
+        return [m for m in made if m is not None]
