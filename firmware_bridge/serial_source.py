@@ -195,7 +195,7 @@ class _Port:
     def _run(self) -> None:
         try:
             self._serve()
-        except Exception as e:  # noqa: BLE001 - a dead reader must not look like a quiet device
+        except Exception as e:  # a dead reader must not look like a quiet device
             self.source._fail(f"serial reader for {self.url} stopped on an internal error "
                               f"({type(e).__name__}: {e}); please report it")
             self.close()
@@ -232,7 +232,7 @@ class _Port:
             try:
                 size = SOCKET_READ_CHUNK if self._chunked else max(1, port.in_waiting)
                 data = port.read(size)
-            except Exception as e:  # noqa: BLE001 - the transport boundary: any failure means "port lost"
+            except Exception as e:  # the transport boundary: any failure means "port lost"
                 self.last_error = f"{type(e).__name__}: {e}"
                 return
             if data:

@@ -58,7 +58,8 @@ def check_config(config: Dict[str, Any], where: str) -> None:
         if not isinstance(config[k], int) or isinstance(config[k], bool) or config[k] <= 0:
             raise S2MError(f"{where}: config {k} = {config[k]!r}, a positive integer expected")
     if (config["input_dim"], config["output_dim"]) != (50, 66):
-        raise S2MError(f"{where}: input_dim/output_dim are {config['input_dim']}/{config['output_dim']}, 50/66 expected")
+        got = f"{config['input_dim']}/{config['output_dim']}"
+        raise S2MError(f"{where}: input_dim/output_dim are {got}, 50/66 expected")
     d, heads, W = config["hidden_dim"], config["transformer_n_heads"], config["input_T"]
     if d % heads or d % CROSS_HEADS:
         raise S2MError(f"{where}: hidden_dim {d} must divide by transformer_n_heads {heads} and by {CROSS_HEADS}")

@@ -217,8 +217,10 @@ def test_runtime_refuses_truncated_or_foreign_bundles(official_dir: Path, tmp_pa
             blob = z.read(name)
             if name == "__manifest__.npy":
                 arr = np.load(__import__("io").BytesIO(blob))
-                man = json.loads(bytes(arr)); man["version"] = 99
-                buf = __import__("io").BytesIO(); np.save(buf, np.frombuffer(json.dumps(man).encode(), np.uint8))
+                man = json.loads(bytes(arr))
+                man["version"] = 99
+                buf = __import__("io").BytesIO()
+                np.save(buf, np.frombuffer(json.dumps(man).encode(), np.uint8))
                 blob = buf.getvalue()
             w.writestr(name, blob)
     with pytest.raises(S2MError, match="format version 99"):

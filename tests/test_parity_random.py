@@ -3,8 +3,6 @@ configs other than the authors' (d, layers, heads, W, T), after torch.save -> to
 reader -> bundle -> load_model."""
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from conftest import require_torch

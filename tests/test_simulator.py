@@ -163,7 +163,7 @@ def test_stall_loses_one_sides_samples_without_a_reconnect() -> None:
     assert stats.drops_by_side == {"L": 0, "R": 50} and stats.reconnects == 0
     assert [(g.side, g.reason, g.missing) for g in src.gaps] == [("R", "drop", 50)]
     flags = frame_arrays(frames)[1]
-    assert (flags[:, 1] == Flag.MISSING).sum() == 15 - 6  # 0.5 s, less the 0.2 s bridged at each edge
+    assert (flags[:, 1] == Flag.MISSING).sum() == 15  # 0.5 s at 30 Hz: longer than max_gap_s, not bridged
     assert np.all(flags[:, 0] == Flag.VALID)
 
 

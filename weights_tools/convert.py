@@ -77,7 +77,7 @@ def _read_normalizer(path: Path) -> Dict[str, Any]:
     return out
 
 
-def convert(model_dir: "str | Path", output: "str | Path", normalizer: "str | Path | None" = None) -> Dict[str, Any]:
+def convert(model_dir: str | Path, output: str | Path, normalizer: str | Path | None = None) -> Dict[str, Any]:
     """Convert; returns the manifest written. Raises WeightsError with every problem found."""
     model_dir = Path(model_dir)
     if not model_dir.is_dir():
@@ -100,7 +100,9 @@ def convert(model_dir: "str | Path", output: "str | Path", normalizer: "str | Pa
     for net in bundle.NETWORKS:
         path = model_dir / f"{net}.pth"
         if not path.exists():
-            raise WeightsError(f"{path}: missing; a model directory holds model_prior.pth, model.pth, model_trans.pth")
+            raise WeightsError(
+                f"{path}: missing; a model directory holds model_prior.pth, model.pth, model_trans.pth"
+            )
         sd = torch_zip.load(path)
         if not isinstance(sd, dict):
             raise WeightsError(f"{path}: not a state dict (found {type(sd).__name__})")
@@ -139,9 +141,9 @@ def convert(model_dir: "str | Path", output: "str | Path", normalizer: "str | Pa
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="s2m-convert", description="Convert a Step2Motion checkpoint directory.")
-    parser.add_argument("model_dir", help="directory with copy_config.json, model_prior.pth, model.pth, model_trans.pth")
+    parser.add_argument("model_dir", help="the authors' model directory (copy_config.json and the .pth files)")
     parser.add_argument("-o", "--output", required=True, help="bundle to write, e.g. model.s2m.npz")
-    parser.add_argument("--normalizer", help="normalizer .pth (default MODEL_DIR/normalizer_<config normalizer>.pth)")
+    parser.add_argument("--normalizer", help="normalizer .pth (default: MODEL_DIR/normalizer_<name>.pth)")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     args = parser.parse_args(argv)
     try:

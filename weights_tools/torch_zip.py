@@ -130,7 +130,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
         return self._storages[key]
 
 
-def load(path: "str | Path") -> Any:
+def load(path: str | Path) -> Any:
     """Unpickle a torch zip checkpoint into OrderedDicts of NumPy arrays (or a `Normalizer`)."""
     path = Path(path)
     where = str(path)
