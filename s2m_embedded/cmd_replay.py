@@ -47,10 +47,13 @@ DEFAULT_RING_CAPACITY = 1024  # 34 s of poses at 30 Hz
 
 # ---- the model ---------------------------------------------------------------------------------
 
-def model_path(arg: Optional[str]) -> Path:
-    """--model, or the bundled demo model (s2m_embedded.demo, when the install has one)."""
+def model_path(arg: Optional[str], recorded: Optional[str] = None) -> Path:
+    """--model; else the model a session was recorded with, if it is still there; else the bundled
+    demo model (s2m_embedded.demo, when the install has one)."""
     if arg:
         return Path(arg)
+    if recorded and Path(recorded).is_file():
+        return Path(recorded)
     try:
         from .demo import default_model_path  # type: ignore[import-not-found]
     except ImportError:
@@ -77,11 +80,11 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
                         "default: the bundled demo model")
     parser.add_argument("--steps", type=int, metavar="N",
                         help="sampler steps (default: the model's full chain, diffusion_T)")
-    parser.add_argument("--sampler", choices=sorted(SAMPLERS), default="ddpm",
+    parser.add_argument("--sampler", choices=sorted(SAMPLERS),
                         help="ddpm (the authors', ancestral) or ddim (deterministic); default ddpm")
-    parser.add_argument("--w", type=float, default=1.0, metavar="W",
+    parser.add_argument("--w", type=float, metavar="W",
                         help="guidance weight (default 1; below 1 also runs the unconditioned pass)")
-    parser.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    parser.add_argument("--seed", type=int, help="noise seed (default 0)")
     parser.add_argument("--vertical-th", action="store_true",
                         help="zero small vertical root displacements (the authors' vertical_th option)")
     parser.add_argument("--threads", type=int, metavar="N", help="threads for the network (default: all cores)")
@@ -97,10 +100,32 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
                         "0 = pure gyro integration as in the paper; a --record file's own gain by default)")
 
 
+def resolve_sampling(args: argparse.Namespace, header: Optional[Dict[str, str]] = None) -> None:
+    """Fill --sampler/--w/--seed/--steps left unset: from a session's header (so a replay repeats the
+    live run), else the defaults (ddpm, 1, 0, the full chain)."""
+    header = header or {}
+    defaults = {"sampler": ("Sampler", str, "ddpm"), "w": ("Guidance", float, 1.0), "seed": ("Seed", int, 0),
+                "steps": ("Steps", int, None)}
+    for name, (key, kind, default) in defaults.items():
+        if getattr(args, name) is not None:
+            continue
+        value: Any = default
+        if key in header:
+            try:
+                value = kind(header[key])
+            except ValueError:
+                raise S2MError(f"session header '{key}: {header[key]}' is not a valid {name}") from None
+        setattr(args, name, value)
+    if args.sampler not in SAMPLERS:
+        raise S2MError(f"sampler {args.sampler!r}: choose one of {', '.join(sorted(SAMPLERS))}")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", metavar="RECORDING",
                         help="OpenGo text export, `s2m run --record` file, or .npz with insole [F, 50]")
     add_model_arguments(parser)
+    parser.add_argument("--pace", type=float, default=0.0, metavar="X",
+                        help="publish poses at X times real time (for ring consumers; default 0 = at once)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -115,6 +140,7 @@ class ReplayInput:
     truth: Optional[np.ndarray] = None  # [F, 22, 3]
     gain: Optional[float] = None
     notes: List[str] = field(default_factory=list)
+    header: Dict[str, str] = field(default_factory=dict)  # a session recording's header lines
 
 
 def _is_session_file(path: Path) -> bool:
@@ -157,7 +183,7 @@ def load_input(path: Path, gain: Optional[float] = None) -> ReplayInput:
     if _is_session_file(path):
         session = read_session(path)
         g = session.gain if gain is None else gain
-        result = ReplayInput(session_frames(session.samples, g), "session", gain=g)
+        result = ReplayInput(session_frames(session.samples, g), "session", gain=g, header=session.meta)
         if not session.complete:
             result.notes.append("partial recording: the session did not end cleanly; replaying what was saved")
         return result
@@ -177,7 +203,7 @@ class Progress:
         self.enabled = enabled
         self.tty = enabled and hasattr(stream, "isatty") and stream.isatty()
         self.t0 = time.monotonic()
-        self._last = 0.0
+        self._last = 0.0 if self.tty else self.t0  # a log gets its first line after 5 s, not at once
         self._drawn = False
 
     def update(self, done: int) -> None:
@@ -246,6 +272,20 @@ def reconstruct_windows(model: Model, insole: np.ndarray, *, steps: Optional[int
     return motion
 
 
+def publish(ring: PoseWriter, part: Motion, frames: FrameTable, pace: float, t0: float) -> None:
+    """Write poses to the ring: at once, or each when it is due at `pace` x real time from t0."""
+    span = slice(part.start, part.start + len(part))
+    if pace <= 0:
+        ring.write_many(part.global_joints, part.root, frames.t_s[span], frames.flags[span])
+        return
+    for k in range(len(part)):
+        f = part.start + k
+        delay = t0 + f / (FPS * pace) - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        ring.write(part.global_joints[k], part.root[k], float(frames.t_s[f]), int(frames.flags[f]))
+
+
 def _config(args: argparse.Namespace, model: Model, model_file: Path, data: ReplayInput,
             steps: int) -> Dict[str, Any]:
     return {
@@ -268,8 +308,11 @@ def run(args: argparse.Namespace) -> int:
     if args.gain is not None and not (math.isfinite(args.gain) and args.gain >= 0):
         raise S2MError(f"--gain {args.gain}: give a number >= 0")
     path = Path(args.recording)
+    if not (math.isfinite(args.pace) and args.pace >= 0):
+        raise S2MError(f"--pace {args.pace}: give a number >= 0 (times real time; 0 = as fast as possible)")
     data = load_input(path, args.gain)
-    model_file = model_path(args.model)
+    resolve_sampling(args, data.header)
+    model_file = model_path(args.model, data.header.get("Model"))
     model = load_model(model_file, threads=args.threads)
     check_sampling_args(args, model)
     F, W = len(data.frames), model.window
@@ -285,13 +328,13 @@ def run(args: argparse.Namespace) -> int:
     ring = PoseWriter(args.ring, args.ring_capacity, fps=FPS) if args.ring else None
     frames = data.frames
 
+    t0 = time.monotonic()
+
     def on_poses(part: Motion, done: int) -> None:
         if ring is not None:
-            span = slice(part.start, part.start + len(part))
-            ring.write_many(part.global_joints, part.root, frames.t_s[span], frames.flags[span])
+            publish(ring, part, frames, args.pace, t0)
         progress.update(done)
 
-    t0 = time.monotonic()
     try:
         motion = reconstruct_windows(model, frames.features, steps=args.steps, sampler=args.sampler, w=args.w,
                                      seed=args.seed, vertical_th=args.vertical_th, on_poses=on_poses)

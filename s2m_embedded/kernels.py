@@ -18,7 +18,8 @@ LN_EPS = 1e-5
 # 1.2e-38, what exp() of anything under -87 gives) is ~100x slower on x86 and ARM alike; so
 # exponents are floored at -80. exp(-80) = 1.8e-35: invisible next to the 1 of a softmax row's
 # maximum or of GELU's x.
-EXP_FLOOR = np.float32(-80.0)  # torch.nn.LayerNorm default, used by every norm of the authors' networks
+EXP_FLOOR = np.float32(-80.0)
+EXP_SAFE = 80.0  # |s| below this: exp(s) is a normal float32 and sums of thousands stay finite  # torch.nn.LayerNorm default, used by every norm of the authors' networks
 
 # Normal upper tail Q(a) = phi(a) * t * P(t), t = 1 / (1 + p a), a >= 0: the classic five-term
 # approximation of the normal distribution (Abramowitz & Stegun 26.2.17, |error| < 7.5e-8,
@@ -70,16 +71,30 @@ def standardize_(x: np.ndarray, out: np.ndarray) -> np.ndarray:
     return out
 
 
-def softmax_rows_(s: np.ndarray) -> np.ndarray:
+def softmax_rows_(s: np.ndarray, bound: float = float("inf")) -> np.ndarray:
     """exp(s - rowmax) in place over the last axis; returns the row sums [..., 1].
 
     The division is left to the caller, who applies it to the much smaller (P V) product.
+    `bound` is an upper bound of |s| known to the caller: below EXP_SAFE, exp(s) can neither
+    overflow nor turn subnormal, so the max-subtraction (a reduction and two passes over
+    s, the most expensive part of a softmax in NumPy) is skipped. The result is the same
+    softmax up to rounding.
     """
+    if bound < EXP_SAFE:
+        np.exp(s, out=s)
+        return s.sum(axis=-1, keepdims=True)
     m = s.max(axis=-1, keepdims=True)
     np.subtract(s, m, out=s)
     np.maximum(s, EXP_FLOOR, out=s)  # exp(-80) = 1.8e-35 stays a normal float32 (see EXP_FLOOR)
     np.exp(s, out=s)
     return s.sum(axis=-1, keepdims=True)
+
+
+def dot_bound(q: np.ndarray, k: np.ndarray) -> float:
+    """An upper bound of |q_i . k_j| over all rows (Cauchy-Schwarz): max |q_i| * max |k_j|."""
+    qq = np.einsum("...i,...i->...", q, q).max()
+    kk = np.einsum("...i,...i->...", k, k).max()
+    return float(np.sqrt(qq) * np.sqrt(kk))
 
 
 def default_threads() -> int:

@@ -22,7 +22,7 @@ import numpy as np
 
 from . import blas, bundle
 from .errors import S2MError
-from .kernels import default_threads, gelu_, softmax_rows_, standardize_
+from .kernels import default_threads, dot_bound, gelu_, softmax_rows_, standardize_
 from .normalizer import Normalizer
 
 F32 = np.float32
@@ -81,7 +81,7 @@ def _attend(q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
     k, v must be C-contiguous (k enters as a transposed view, which BLAS takes as is).
     """
     s = np.matmul(q, k.swapaxes(-1, -2))  # [b, h, Nq, Nk]
-    sums = softmax_rows_(s)
+    sums = softmax_rows_(s, dot_bound(q, k))
     o = np.matmul(s, v)
     o /= sums  # normalise the small [Nq, e] product rather than the [Nq, Nk] weights
     return o

@@ -7,6 +7,7 @@ inputs are one line and exit 2, and so is a missing torch.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -143,14 +144,16 @@ PERTURBED = {
 
 
 @pytest.mark.parametrize("network", list(PERTURBED))
-def test_checkpoint_perturbed_by_1e3_fails_and_names_the_network(network: str, small: Dict[str, Path],
+def test_checkpoint_perturbed_by_1e_3_fails_and_names_the_network(network: str, small: Dict[str, Path],
                                                                  tmp_path: Path) -> None:
     torch = require_torch()
     tensor, must_fail, must_pass = PERTURBED[network]
     tampered = tmp_path / "tampered"
     shutil.copytree(small["dir"], tampered)
     state = torch.load(tampered / network, weights_only=True)
-    state[tensor] += 1e-3
+    # ±1e-3 per element: a uniform shift can vanish in a following LayerNorm (it does in model_trans)
+    signs = torch.randint(0, 2, state[tensor].shape, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    state[tensor] += 1e-3 * signs
     torch.save(state, tampered / network)
     convert(tampered, tmp_path / "tampered.s2m.npz")
 
@@ -167,7 +170,8 @@ def test_checkpoint_perturbed_by_1e3_fails_and_names_the_network(network: str, s
     assert f"{network} differs" in detail
     assert [n for n in PERTURBED if f"{n} differs" in detail] == [network]
     verdict = proc.stdout.strip().splitlines()[-1]
-    assert verdict.startswith("verify: FAIL") and network in verdict
+    assert verdict.startswith("verify: FAIL"), verdict
+    assert re.search(rf"\(suspect {re.escape(network)}; also failed: sources sha256", verdict), verdict
 
 
 def test_bundle_tampered_after_conversion_fails_on_numbers_alone(small: Dict[str, Path], tmp_path: Path) -> None:
@@ -185,7 +189,7 @@ def test_bundle_tampered_after_conversion_fails_on_numbers_alone(small: Dict[str
     by_stage = {c["stage"]: c for c in report["checks"]}
     assert by_stage["sources sha256 (5 files)"]["passed"]
     assert by_stage["model.pth conditioning embeddings"]["passed"]
-    assert not report["checks"][-1]["passed"] or report["checks"][-1]["max_abs"] > 0
+    assert report["suspects"] == ["model.pth"]  # the uncond passes clear model_prior.pth
 
 
 def test_bundle_of_another_directory_fails_the_sha256_check(small: Dict[str, Path], tmp_path: Path) -> None:

@@ -61,19 +61,20 @@ class Check:
     tolerance: Optional[float]
     passed: bool
     detail: str = ""  # why it failed, for checks without numbers
+    files: Tuple[str, ...] = ()  # the checkpoint files whose networks this check runs
 
     @classmethod
     def compare(cls, stage: str, source: str, mine: np.ndarray, theirs: np.ndarray, tolerance: float,
-                scale: float = 1.0) -> Check:
+                scale: float = 1.0, files: Tuple[str, ...] = ()) -> Check:
         """|mine - theirs| (times `scale`, e.g. 1000 for metres -> mm) against `tolerance`."""
         mine, theirs = np.asarray(mine, np.float64), np.asarray(theirs, np.float64)
         if mine.shape != theirs.shape:
             return cls(stage, source, None, None, tolerance, False,
-                       f"shapes differ: runtime {list(mine.shape)}, reference {list(theirs.shape)}")
+                       f"shapes differ: runtime {list(mine.shape)}, reference {list(theirs.shape)}", files)
         err = np.abs(mine - theirs) * scale
         max_abs, mean_abs = float(err.max()), float(err.mean())
         # NaN anywhere must fail: `max <= tol` is False for NaN, and so is this.
-        return cls(stage, source, max_abs, mean_abs, tolerance, bool(max_abs <= tolerance))
+        return cls(stage, source, max_abs, mean_abs, tolerance, bool(max_abs <= tolerance), files=files)
 
 
 @dataclass
@@ -91,9 +92,25 @@ class Report:
     def failed(self) -> List[Check]:
         return [c for c in self.checks if not c.passed]
 
+    def suspects(self) -> List[str]:
+        """Checkpoint files whose networks compute something else, by elimination.
+
+        A failing check of one network convicts it. A failing check of two (the conditioned
+        denoiser runs model_prior's layers and model.pth's cross-attention) convicts the one not
+        cleared by its own passing checks at the same input and t, or both if neither is.
+        """
+        failed = self.failed
+        guilty = {f for c in failed if len(c.files) == 1 for f in c.files}
+        for c in failed:
+            if len(c.files) > 1 and not guilty.intersection(c.files):
+                cleared = {f for p in self.checks if p.passed and p.source == c.source and len(p.files) == 1
+                           and _t_of(p.stage) in ("", _t_of(c.stage)) for f in p.files}
+                guilty.update(set(c.files) - cleared or c.files)
+        return [f for f in CHECKPOINTS if f in guilty]
+
     def to_json(self) -> Dict[str, Any]:
         return {"model_dir": self.model_dir, "bundle": self.bundle, "steps": self.steps,
-                "passed": self.passed, "checks": [asdict(c) for c in self.checks]}
+                "passed": self.passed, "suspects": self.suspects(), "checks": [asdict(c) for c in self.checks]}
 
 
 # --------------------------------------------------------------------------------------------
@@ -222,6 +239,11 @@ def _t_label(t: Union[int, np.ndarray]) -> str:
     return f"t={t}" if isinstance(t, int) else "t=" + ",".join(str(int(v)) for v in t)
 
 
+def _t_of(stage: str) -> str:
+    """The 't=...' word of a denoiser stage, '' for stages without one."""
+    return next((w for w in stage.split() if w.startswith("t=")), "")
+
+
 def network_checks(ref: Any, refm: Any, model: Model, c_norm: np.ndarray, source: str, tol: float,
                    rng: np.random.Generator) -> List[Check]:
     """Every network on the same normalized insole windows c_norm [B, W, 50] and random x_t."""
@@ -231,18 +253,20 @@ def network_checks(ref: Any, refm: Any, model: Model, c_norm: np.ndarray, source
     cond = model.condition(c_norm)
     emb_ref = ref.condition(refm, c_norm)
     checks = [
-        Check.compare("model.pth conditioning embeddings", source, cond.embeddings, emb_ref.numpy(), tol),
+        Check.compare("model.pth conditioning embeddings", source, cond.embeddings, emb_ref.numpy(), tol,
+                      files=("model.pth",)),
         Check.compare("model_trans.pth displacement", source, model.displacement(c_norm),
-                      ref.displacement(refm, c_norm).numpy(), tol),
+                      ref.displacement(refm, c_norm).numpy(), tol, files=("model_trans.pth",)),
     ]
     for t in _timesteps(T, B, rng):
         label = _t_label(t)
         uncond_ref = ref.denoise(refm, x_t, t, None).numpy()
         checks.append(Check.compare(f"model_prior.pth denoise uncond {label}", source,
-                                    model.denoise(x_t, t, None), uncond_ref, tol))
+                                    model.denoise(x_t, t, None), uncond_ref, tol, files=("model_prior.pth",)))
         cond_ref = ref.denoise(refm, x_t, t, emb_ref).numpy()
         checks.append(Check.compare(f"model_prior.pth+model.pth denoise cond {label}", source,
-                                    model.denoise(x_t, t, cond), cond_ref, tol))
+                                    model.denoise(x_t, t, cond), cond_ref, tol,
+                                    files=("model_prior.pth", "model.pth")))
     return checks
 
 
@@ -355,11 +379,11 @@ def format_table(report: Report) -> str:
     lines += [f"FAIL {c.stage}: {c.detail}" for c in report.checks if c.detail]
     failed = report.failed
     if failed:
-        culprits = [name for name in CHECKPOINTS if any(name in c.stage for c in failed)]
-        culprits += [c.stage.split()[0] for c in failed if not any(name in c.stage for name in CHECKPOINTS)]
-        networks = list(dict.fromkeys(culprits))  # first mention order, no repeats
+        others = [c.stage.split(" (")[0] for c in failed if not c.files]
+        blame = [f"suspect {', '.join(report.suspects())}"] if report.suspects() else []
+        blame += [f"also failed: {', '.join(others)}"] if others else []
         lines.append(f"verify: FAIL: {len(failed)} of {len(report.checks)} checks out of tolerance "
-                     f"({', '.join(networks)}); do not deploy {report.bundle}")
+                     f"({'; '.join(blame)}); do not deploy {report.bundle}")
     else:
         lines.append(f"verify: PASS: all {len(report.checks)} checks within tolerance; "
                      f"{report.bundle} computes what {report.model_dir} computes")
