@@ -16,22 +16,24 @@ thread denoises a window, and the input thread keeps the recording and the frame
 
 Falling behind. A window of W frames is due every hop = W/2 frames: the budget per window is
 hop / (30 Hz x the input's pace), 1.67 s for W = 100 live (the pace, source seconds per wall
-second, is measured on the samples' clock: an accelerated simulation has less time). When a
-window took more than 90% of that budget, or more than two hops of frames wait, twice in a row,
-`s2m run` says so on stderr and lowers the sampler steps for the next windows to about 70% of the budget (never below
---min-steps; never raised again in the session). A new Reconstructor with the fewer steps takes
-over: it is first run on the last W frames already published (its output there is discarded,
-only its root is aligned to the published one), so the inpainting chain restarts one window
-back; the first new pose is flagged (outputs.FLAG_STEPS_CHANGED). At --min-steps it only reports
-that the latency grows; no frame is ever skipped.
+second, is measured on the samples' clock: an accelerated simulation has less time). When the
+last windows took more than 90% of that budget (their mean), or more than two hops of frames wait
+and that backlog grows, twice in a row, `s2m run` says so on stderr and lowers the sampler steps
+for the next windows to about 70% of the budget (never below --min-steps; never raised again in
+the session). A new Reconstructor with the fewer steps takes over: it is first run on the last W
+frames already published (its output there is discarded, only its root is aligned to the
+published one), so the inpainting chain restarts one window back; the first new pose is flagged
+(outputs.FLAG_STEPS_CHANGED). At --min-steps it only reports that the latency grows; no frame is
+ever skipped.
 
 Stopping. SIGINT or SIGTERM (or --duration, or --idle-exit after the input went quiet): the input
 is closed, the samples already received become frames, the window being computed finishes, the
 frames already received are reconstructed and the session end is flushed (the clip-end window),
 then the ring is closed (readers see the end of the stream) and the files are finalised (npz,
 bvh, jsonl; the --record file). Exit status 0. A second signal aborts at once (status 130) and
-leaves only `*.partial` files. `s2m replay RECORD_FILE` later gives the same frames (and, with
-the same --steps/--seed and no step change, the same poses).
+leaves only `*.partial` files. `s2m replay RECORD_FILE` later gives the same frames and, unless
+the steps were lowered, the same poses (it takes the model, steps, sampler, seed and gain from the
+recording's header).
 
 Status line fields: input sample rate (both insoles, and per side), frames per second, samples
 lost (sequence gaps, plus consumer overflows), windows per second, latency from a frame's last
@@ -76,6 +78,7 @@ BEHIND_FRACTION = 0.9  # a window taking more of its budget than this is "behind
 TARGET_FRACTION = 0.7  # steps are lowered to use about this much of the budget
 STRIKES = 2  # consecutive behind windows before acting
 COOLDOWN_WINDOWS = 2  # windows ignored after a change (the new reconstructor's first ones)
+SMOOTHING_WINDOWS = 4  # decisions look at the mean of this many recent windows
 _END = object()  # end of the frame stream
 
 
@@ -202,7 +205,11 @@ def _join(parts: List[Motion], emitted: int) -> Motion:
 
 
 class StepGovernor:
-    """Decides when the session is behind and how many steps to use next (module docstring)."""
+    """Decides when the session is behind and how many steps to use next (module docstring).
+
+    Window times jitter (other processes, the GIL): decisions use the mean of the last few windows,
+    and a backlog counts only when it grew by more than a hop over them.
+    """
 
     def __init__(self, steps: int, min_steps: int) -> None:
         self.steps = steps
@@ -210,24 +217,29 @@ class StepGovernor:
         self.strikes = 0
         self.cooldown = COOLDOWN_WINDOWS  # the first windows follow the calibration burst of frames
         self.at_floor = False
+        self._recent: Deque[Tuple[float, int]] = collections.deque(maxlen=SMOOTHING_WINDOWS)
+        self.mean_s = 0.0  # mean time of the recent windows
 
     def observe(self, window_s: float, budget_s: float, backlog_frames: int, hop: int) -> Optional[int]:
         """After a window: the new step count, or None to keep the current one."""
         if self.cooldown > 0:
             self.cooldown -= 1
             return None
-        behind = window_s > BEHIND_FRACTION * budget_s or backlog_frames > 2 * hop
+        self._recent.append((window_s, backlog_frames))
+        mean_s = self.mean_s = float(np.mean([w for w, _ in self._recent]))
+        oldest_backlog = self._recent[0][1]
+        growing = backlog_frames > 2 * hop and backlog_frames > oldest_backlog + hop // 2
+        behind = mean_s > BEHIND_FRACTION * budget_s or growing
         self.strikes = self.strikes + 1 if behind else 0
         self.at_floor = behind and self.steps <= self.min_steps
         if self.strikes < STRIKES or self.steps <= self.min_steps:
             return None
-        per_step = window_s / self.steps
+        per_step = mean_s / self.steps
         target = int(TARGET_FRACTION * budget_s / per_step) if per_step > 0 else self.min_steps
-        if backlog_frames > 2 * hop:  # a queue to work off as well: go lower still
-            target = min(target, self.steps // 2)
         self.steps = max(self.min_steps, min(self.steps - 1, target))
         self.strikes = 0
         self.cooldown = COOLDOWN_WINDOWS
+        self._recent.clear()  # times at the old step count say nothing about the new one
         return self.steps
 
 
@@ -264,7 +276,7 @@ class Counters:
         """Source seconds per wall second (1 live; more for an accelerated simulation)."""
         with self.lock:
             marks = list(self.clock_marks)
-        if len(marks) < 2 or marks[-1][0] - marks[0][0] < 0.5:
+        if len(marks) < 2 or marks[-1][0] - marks[0][0] < 0.25:
             return 1.0
         (w0, t0), (w1, t1) = marks[0], marks[-1]
         return max(1e-3, (t1 - t0) / 1e6 / (w1 - w0))
@@ -515,6 +527,7 @@ def run(args: argparse.Namespace) -> int:
     outputs: Optional[StreamingOutputs] = None
     recorder: Optional[SessionRecorder] = None
     source = None
+    reader: Optional[InputThread] = None
     finished = False
     status_done = threading.Event()
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -567,6 +580,8 @@ def run(args: argparse.Namespace) -> int:
             stop.set()
             if source is not None:
                 source.close()
+            if reader is not None and reader.is_alive():
+                reader.join(timeout=5.0)  # it owns the recorder until it ends
             if outputs is not None:
                 outputs.abort()
             if recorder is not None:
@@ -618,8 +633,8 @@ def _session(recon: AdaptiveReconstructor, governor: StepGovernor, frames: queue
             new_steps = governor.observe(window_s, budget, waiting, hop)
             if new_steps is not None:
                 old = recon.steps
-                printer(f"BEHIND: window took {window_s:.2f} s of a {budget:.2f} s budget, {waiting} frames "
-                        f"waiting; lowering steps {old} -> {new_steps} from frame {recon.emitted}")
+                printer(f"BEHIND: windows take {governor.mean_s:.3f} s of a {budget:.3f} s budget, {waiting} "
+                        f"frames waiting; lowering steps {old} -> {new_steps} from frame {recon.emitted}")
                 publisher.seams.add(recon.emitted)
                 publisher.publish(recon.set_steps(new_steps))
                 with counters.lock:

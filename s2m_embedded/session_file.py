@@ -8,26 +8,30 @@ spreadsheet. UTF-8, tab separated:
     # Recorded by: s2m run 0.1.0
     # Start time: 2025-01-31T10:22:31+01:00
     # Port: /dev/ttyACM0                   (and "Port right", "Clock", "Gain", "Model", "Steps", ...)
-    # time<TAB>left pressure 1[N/cm²] ... right center of pressure Y[-0.5...+0.5]<TAB>left sequence<TAB>right sequence
-    12.340000<TAB>...25 left cells...<TAB>...25 right cells...<TAB>1234<TAB>1234
+    # time<TAB>left pressure 1[N/cm²] ... right center of pressure Y[-0.5...+0.5]<TAB>left sequence ... right arrival
+    12.340000<TAB>...25 left cells...<TAB>...25 right cells...<TAB>1234<TAB>1234<TAB>0<TAB>1
     ...
     # End: complete, 3369 samples
 
 One row per sample time (seconds with 6 decimals = the samples' exact microseconds), rows in
 increasing time; a side without a sample at that time has empty cells. Values are the samples as
 the source delivered them (acceleration in the insole's IMU frame, g), printed with 9 significant
-digits so every float32 reads back bit for bit; the last two columns are the device sequence
-numbers (OpenGo readers keep them as extra columns). The recorder holds rows back for `reorder_s`
-(1 s) so two ports whose samples arrive slightly out of order still give increasing rows.
+digits so every float32 reads back bit for bit. Four extra columns (OpenGo readers keep them as
+extras): each side's device sequence number, and each sample's arrival index (0, 1, 2, ... in the
+order the session received them). The recorder holds rows back for `reorder_s` (1 s) so that two
+ports whose samples arrive slightly out of time order still give increasing rows.
 
 Complete or partial. While recording, the file is `FILE.partial`; `close()` writes the `# End:`
 line and renames it to FILE. A session that was killed leaves `FILE.partial` without the end
 line: `read_session` reads it (dropping a cut last line) and says it is partial.
 
-Frames. `FramePipeline` (live) and `session_frames` (replay) turn samples into the model's 30 Hz
-frames the same way: IMU frame -> world frame (firmware_bridge.imu_frame) -> resampling
-(firmware_bridge.resample) -> `GapFiller`; the streaming and batch forms of each step give the same
-numbers, so a replay of a recording reproduces the live session's input frame for frame.
+Frames. `FramePipeline` turns samples into the model's 30 Hz frames: IMU frame -> world frame
+(firmware_bridge.imu_frame) -> resampling (firmware_bridge.resample) -> `GapFiller`. Live, it runs
+on the samples as they arrive; `session_frames` runs the same streaming pipeline on a recording's
+samples in their recorded arrival order. That matters: when the two insoles' samples arrive
+skewed (two ports), the streaming orientation calibration and the resampler's decisions after a
+long silence depend on the arrival order, so only the arrival order reproduces the live frames
+exactly. `fill_gaps` is the batch form for exports without arrival order (OpenGo files).
 """
 from __future__ import annotations
 
@@ -41,9 +45,9 @@ from typing import Dict, List, NamedTuple, Optional, Sequence, TextIO, Tuple, Un
 
 import numpy as np
 
-from firmware_bridge.imu_frame import DEFAULT_GAIN, WorldFrameStream, samples_to_world
+from firmware_bridge.imu_frame import DEFAULT_GAIN, WorldFrameStream
 from firmware_bridge.opengo import Recording, read_opengo
-from firmware_bridge.resample import Flag, FrameAssembler, Resampled, resample_samples
+from firmware_bridge.resample import Flag, FrameAssembler, Resampled
 from firmware_bridge.samples import FEATURES, FEATURES_PER_SIDE, SIDES, Sample, side_offset
 
 from .errors import S2MError
@@ -64,6 +68,7 @@ _QUANTITIES = ([f"pressure {i}[N/cm²]" for i in range(1, 17)]
                + [f"center of pressure {a}[-0.5...+0.5]" for a in "XY"])
 FEATURE_COLUMNS: Tuple[str, ...] = tuple(f"{_SIDE_WORD[s]} {q}" for s in SIDES for q in _QUANTITIES)
 SEQ_COLUMNS: Tuple[str, ...] = ("left sequence", "right sequence")
+ARRIVAL_COLUMNS: Tuple[str, ...] = ("left arrival", "right arrival")
 _CELLS = "\t".join(["%.9g"] * FEATURES_PER_SIDE)  # 9 significant digits: float32 round trip
 _EMPTY_SIDE = "\t" * (FEATURES_PER_SIDE - 1)
 
@@ -78,9 +83,13 @@ def _side_cells(sample: Optional[Sample]) -> str:
     return _EMPTY_SIDE if sample is None else _CELLS % tuple(sample.features().tolist())
 
 
-def format_row(t_us: int, left: Optional[Sample], right: Optional[Sample]) -> str:
-    seqs = "\t".join("" if s is None else str(int(s.seq)) for s in (left, right))
-    return f"{_time_text(t_us)}\t{_side_cells(left)}\t{_side_cells(right)}\t{seqs}\n"
+def format_row(t_us: int, left: Optional[Tuple[int, Sample]], right: Optional[Tuple[int, Sample]]) -> str:
+    """One row; each side None or (arrival index, sample)."""
+    sides = (left, right)
+    seqs = "\t".join("" if e is None else str(int(e[1].seq)) for e in sides)
+    arrivals = "\t".join("" if e is None else str(e[0]) for e in sides)
+    cells = "\t".join(_side_cells(None if e is None else e[1]) for e in sides)
+    return f"{_time_text(t_us)}\t{cells}\t{seqs}\t{arrivals}\n"
 
 
 class SessionRecorder:
@@ -92,7 +101,7 @@ class SessionRecorder:
         self.reorder_us = int(round(reorder_s * 1e6))
         self.samples = 0  # written or waiting to be
         self.refused = 0  # too late to keep the rows in time order, or a second sample of a side at one time
-        self._rows: Dict[int, List[Optional[Sample]]] = {}
+        self._rows: Dict[int, List[Optional[Tuple[int, Sample]]]] = {}
         self._times: List[int] = []  # heap of the pending rows' times
         self._newest_us: Optional[int] = None
         self._written_upto_us: Optional[int] = None
@@ -104,7 +113,7 @@ class SessionRecorder:
         header = {FORMAT_KEY: str(FORMAT_VERSION), **meta}
         for key, value in header.items():
             self._file.write(f"# {key}: {' '.join(str(value).split())}\n")
-        self._file.write("# time\t" + "\t".join(FEATURE_COLUMNS + SEQ_COLUMNS) + "\n")
+        self._file.write("# time\t" + "\t".join(FEATURE_COLUMNS + SEQ_COLUMNS + ARRIVAL_COLUMNS) + "\n")
 
     def add(self, sample: Sample) -> bool:
         """Record one sample; False (and not recorded) if it cannot be placed in time order."""
@@ -120,7 +129,7 @@ class SessionRecorder:
         if row[column] is not None:
             self.refused += 1
             return False
-        row[column] = sample
+        row[column] = (self.samples, sample)
         self.samples += 1
         self._newest_us = t if self._newest_us is None else max(self._newest_us, t)
         self._write_rows(self._newest_us - self.reorder_us)
@@ -205,12 +214,15 @@ def _read_recording(path: Path, cut_last_line: bool) -> Recording:
 
 
 def recording_samples(recording: Recording) -> List[Sample]:
-    """The real samples of a recording in time order (left first at equal times), with the device
-    sequence numbers of the `left/right sequence` columns where the file has them."""
+    """The real samples of a recording in arrival order where the file has `arrival` columns (else
+    in time order, left first at equal times), with the device sequence numbers of the `sequence`
+    columns where it has them."""
     seq_columns = {s: recording.extra.get(name) for s, name in zip(SIDES, SEQ_COLUMNS)}
+    arrival_columns = {s: recording.extra.get(name) for s, name in zip(SIDES, ARRIVAL_COLUMNS)}
     derived = recording.sequence
     t_us = recording.t_us
     out: List[Sample] = []
+    order: List[float] = []
     for i in range(len(t_us)):
         for column, side in enumerate(SIDES):
             if not recording.valid[i, column]:
@@ -220,6 +232,10 @@ def recording_samples(recording: Recording) -> List[Sample]:
             v = recording.raw[i, side_offset(side):side_offset(side) + FEATURES_PER_SIDE]  # [25]
             out.append(Sample(side, seq & 0xFFFF, int(t_us[i]), v[0:16].copy(), v[16:19].copy(),
                               v[19:22].copy(), float(v[22]), v[23:25].copy()))
+            arrivals = arrival_columns[side]
+            order.append(arrivals[i] if arrivals is not None and math.isfinite(arrivals[i]) else len(order))
+    if all(arrival_columns[s] is not None for s in SIDES):
+        out = [out[k] for k in np.argsort(np.asarray(order), kind="stable")]
     return out
 
 
@@ -300,21 +316,26 @@ class FrameTable:
 
 
 def fill_gaps(resampled: Resampled) -> FrameTable:
-    """GapFiller over a whole resampled sequence."""
+    """GapFiller over a whole resampled sequence (batch-resampled exports)."""
     filler = GapFiller()
     frames = [f for f in (filler.push(t, x, fl) for t, x, fl in
                           zip(resampled.t_s, resampled.features, resampled.flags)) if f is not None]
+    return frame_table(frames, filler)
+
+
+def session_frames(samples: Sequence[Sample], gain: float = DEFAULT_GAIN) -> FrameTable:
+    """Model frames of recorded samples in arrival order: what FramePipeline gave live."""
+    pipeline = FramePipeline(gain)
+    frames = [f for s in samples for f in pipeline.push(s)] + pipeline.flush()
+    return frame_table(frames, pipeline.filler)
+
+
+def frame_table(frames: Sequence[ModelFrame], filler: GapFiller) -> FrameTable:
     if not frames:
         return FrameTable(np.zeros(0), np.zeros((0, FEATURES), np.float32), np.zeros(0, np.uint32),
                           filler.dropped, filler.held)
     return FrameTable(np.array([f.t_s for f in frames]), np.stack([f.features for f in frames]),
                       np.array([f.flags for f in frames], np.uint32), filler.dropped, filler.held)
-
-
-def session_frames(samples: Sequence[Sample], gain: float = DEFAULT_GAIN) -> FrameTable:
-    """Model frames of recorded samples: exactly what FramePipeline gave live for the same samples."""
-    world = samples_to_world(samples, gain=gain)
-    return fill_gaps(resample_samples(world, FRAME_RATE, MAX_GAP_S))
 
 
 class FramePipeline:

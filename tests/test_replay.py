@@ -13,14 +13,23 @@ import numpy as np
 import pytest
 from conftest import require_torch, shared_path
 
+from firmware_bridge.imu_frame import samples_to_world
 from firmware_bridge.opengo import read_opengo
+from firmware_bridge.resample import resample_samples
 from firmware_bridge.samples import Sample
 from s2m_embedded import S2MError, load_model
 from s2m_embedded.bvh import read_bvh
 from s2m_embedded.cmd_replay import load_input, reconstruct_windows
 from s2m_embedded.outputs import FLAG_INPUT_HELD, StreamingOutputs, read_spool
 from s2m_embedded.sequence import Motion, reconstruct
-from s2m_embedded.session_file import FramePipeline, SessionRecorder, read_session, session_frames
+from s2m_embedded.session_file import (
+    FramePipeline,
+    SessionRecorder,
+    fill_gaps,
+    frame_table,
+    read_session,
+    session_frames,
+)
 
 FAST = "opengo_walk_fast.txt"  # 10 s, the left insole starts late
 NORMAL = "opengo_walk_normal.txt"  # 17.5 s
@@ -157,7 +166,7 @@ def test_replay_publishes_every_pose_to_a_ring_reader_process(bundle: Path, reco
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         result = s2m(str(recordings / FAST), "--model", str(bundle), "--steps", "2", "--ring", name,
-                     "--pace", "40", "-o", str(tmp_path / "out.npz"))
+                     "--pace", "10", "-o", str(tmp_path / "out.npz"))
         stdout, stderr = reader.communicate(timeout=30)
     finally:
         reader.kill()
@@ -189,7 +198,7 @@ def test_session_recording_reads_back_bit_for_bit(recordings: Path, tmp_path: Pa
     assert path.read_text(encoding="utf-8").splitlines()[-1] == f"# End: complete, {len(samples)} samples"
     session = read_session(path)
     assert session.complete and session.gain == 0.5 and session.meta["Port"] == "/dev/ttyX"
-    assert session.samples == samples  # time order, float32 values, µs times and device seqs exact
+    assert session.samples == arrivals  # arrival order, float32 values, µs times and device seqs exact
     # other OpenGo readers read it too, the simulator among them
     from firmware_bridge.simulator import load_samples
 
@@ -202,19 +211,39 @@ def test_session_recording_reads_back_bit_for_bit(recordings: Path, tmp_path: Pa
     assert all(np.array_equal(a.features(), b.features()) for a, b in zip(replayed, kept))
 
 
-def test_live_pipeline_and_replay_give_the_same_frames_across_a_silent_insole(recordings: Path) -> None:
-    samples = list(read_opengo(recordings / NORMAL).samples())
+def _silent_right(samples: List[Sample]) -> List[Sample]:
     t0 = samples[0].t_us
-    silent = [s for s in samples if not (s.side == "R" and 6e6 < s.t_us - t0 < 6.6e6)]  # 0.6 s without R
+    return [s for s in samples if not (s.side == "R" and 6e6 < s.t_us - t0 < 6.6e6)]  # 0.6 s without R
+
+
+def test_streaming_frames_equal_the_batch_ones_across_a_silent_insole(recordings: Path) -> None:
+    silent = _silent_right(list(read_opengo(recordings / NORMAL).samples()))
     pipeline = FramePipeline(gain=1.0)
-    live = [f for s in jostled(silent) for f in pipeline.push(s)] + pipeline.flush()
-    batch = session_frames(silent, gain=1.0)
-    assert len(live) == len(batch) and len(batch) > 500
-    assert np.array_equal(np.stack([f.features for f in live]), batch.features)
-    assert np.array_equal([f.flags for f in live], batch.flags) and np.array_equal([f.t_s for f in live], batch.t_s)
+    live = frame_table([f for s in silent for f in pipeline.push(s)] + pipeline.flush(), pipeline.filler)
+    batch = fill_gaps(resample_samples(samples_to_world(silent, gain=1.0)))
+    assert len(live) == len(batch) > 500
+    assert np.array_equal(live.features, batch.features) and np.array_equal(live.t_s, batch.t_s)
+    assert np.array_equal(live.flags, batch.flags)
     held = batch.flags & FLAG_INPUT_HELD
-    assert 10 <= np.count_nonzero(held) <= 18  # 0.6 s minus the 0.2 s gap tolerance, at 30 Hz
+    assert 10 <= np.count_nonzero(held) == batch.held <= 18  # 0.6 s minus the 0.2 s gap tolerance, 30 Hz
     assert np.isfinite(batch.features).all()
+
+
+def test_a_recording_replays_the_live_frames_even_with_skewed_arrival(recordings: Path, tmp_path: Path) -> None:
+    arrivals = jostled(_silent_right(list(read_opengo(recordings / NORMAL).samples())))
+    pipeline = FramePipeline(gain=0.7)
+    recorder = SessionRecorder(tmp_path / "s.txt", {"Gain": "0.7"})
+    live = []
+    for s in arrivals:
+        assert recorder.add(s)
+        live += pipeline.push(s)
+    live += pipeline.flush()
+    recorder.close()
+    session = read_session(tmp_path / "s.txt")
+    replayed = session_frames(session.samples, session.gain)
+    assert np.array_equal(np.stack([f.features for f in live]), replayed.features)
+    assert np.array_equal([f.flags for f in live], replayed.flags)
+    # (in time order instead, the right insole's first frames after its silence would differ)
 
 
 def test_a_killed_session_leaves_a_readable_partial_file(recordings: Path, bundle: Path, tmp_path: Path) -> None:

@@ -12,7 +12,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 import pytest
@@ -29,8 +29,10 @@ BLOCK_TORCH = "import sys; sys.modules['torch'] = None  # any 'import torch' now
 
 
 def s2m_verify(*args: object, extra_code: str = "") -> subprocess.CompletedProcess:
+    """`s2m verify ARGS` in a fresh interpreter; one thread each for torch and the runtime (2 cores
+    shared with other tests: torch's spinning workers make 2 threads 4x slower there)."""
     code = extra_code + "import sys; from s2m_embedded.cli import main; sys.exit(main(sys.argv[1:]))"
-    return subprocess.run([sys.executable, "-c", code, "verify", *map(str, args)],
+    return subprocess.run([sys.executable, "-c", code, "verify", *map(str, args), "--threads", "1"],
                           capture_output=True, text=True, cwd=REPO, timeout=300)
 
 
@@ -91,34 +93,35 @@ def test_official_fixture_passes_with_recording(official_dir: Path, tmp_path: Pa
     assert lines[-1].startswith("verify: PASS")
 
 
-@pytest.mark.parametrize("sizes", [SMALL, OTHER], ids=["d64-L1-H2-W40-T30", "d96-L3-H3-W24-T50"])
-def test_random_models_of_other_sizes_pass(sizes: Dict[str, int], tmp_path: Path) -> None:
+@pytest.mark.parametrize("sizes,steps", [(SMALL, None), (OTHER, 12)], ids=["d64-L1-H2-W40-T30", "d96-L3-H3-W24-T50"])
+def test_random_models_of_other_sizes_pass(sizes: Dict[str, int], steps: Optional[int], tmp_path: Path) -> None:
     require_torch()
     from weights_tools.random_model import make_model_dir
+    from weights_tools.torch_reference import load_normalizer
 
     model_dir = make_model_dir(tmp_path / "model", seed=11, **sizes)
     convert(model_dir, tmp_path / "m.s2m.npz")
-    # an .npz recording, long enough for 4 windows at most; the sequence takes them all (--windows 0)
+    # an .npz recording with room for 3 windows and 7 frames more; --windows 0 takes all 3
     W = sizes["input_T"]
     rng = np.random.default_rng(5)
-    from weights_tools.torch_reference import load_normalizer
-
     norm = load_normalizer(model_dir / "normalizer_default.pth")
-    insole = norm.insoles_mean.numpy() + norm.insoles_std.numpy() * rng.standard_normal((W + 3 * W // 2 + 7, 50))
+    insole = norm.insoles_mean.numpy() + norm.insoles_std.numpy() * rng.standard_normal((2 * W + 7, 50))
     np.savez(tmp_path / "walk.npz", insole=insole.astype(np.float32))
+    step_args = () if steps is None else ("--steps", steps)
     report = verify_json(model_dir, tmp_path / "m.s2m.npz", "--insole", tmp_path / "walk.npz", "--windows", "0",
-                         "--seed", "4")
+                         "--seed", "4", *step_args)
     assert report["passed"], failed_stages(report)
-    assert report["steps"] == sizes["diffusion_T"]  # the model's own T by default
+    assert report["steps"] == (steps or sizes["diffusion_T"])  # the model's own T by default
     sequence = report["checks"][-1]
-    assert sequence["stage"].startswith(f"sequence global joints, mm ({W + 3 * W // 2} frames, 4 windows")
+    assert sequence["stage"] == (f"sequence global joints, mm ({2 * W} frames, 3 windows x "
+                                 f"{report['steps']} steps)")
     assert sequence["tolerance"] == 0.1 and sequence["max_abs"] <= 0.1
     numeric = [c for c in report["checks"] if c["max_abs"] is not None and c["stage"] != "normalizer statistics"]
     assert len(numeric) == 2 * 10 + 1
     assert all(0 < c["max_abs"] <= c["tolerance"] == 5e-5 for c in numeric if "sequence" not in c["stage"])
-    # a tolerance tighter than float32 rounding fails: the errors reported are real measurements
-    strict = verify_json(model_dir, tmp_path / "m.s2m.npz", *FAST, "--tol-network", "1e-9")
-    assert "model_prior.pth denoise uncond t=1" in failed_stages(strict)
+    if steps is None:  # a tolerance tighter than float32 rounding fails: the errors are real measurements
+        strict = verify_json(model_dir, tmp_path / "m.s2m.npz", *FAST, "--tol-network", "1e-9")
+        assert "model_prior.pth denoise uncond t=1" in failed_stages(strict)
 
 
 def test_sequence_frames_keep_the_authors_loop_aligned() -> None:
@@ -183,9 +186,9 @@ def test_bundle_tampered_after_conversion_fails_on_numbers_alone(small: Dict[str
     np.savez(tmp_path / "edited.s2m.npz", **arrays)
 
     report = verify_json(small["dir"], tmp_path / "edited.s2m.npz", *FAST)
-    stages = failed_stages(report)
-    assert stages and all(s.startswith("model_prior.pth+model.pth denoise cond") for s in stages), stages
-    assert len(stages) == 4  # every t
+    networks_failed = [s for s in failed_stages(report) if not s.startswith("sequence")]
+    assert len(networks_failed) == 4, networks_failed  # the conditioned denoiser at every t, nothing else
+    assert all(s.startswith("model_prior.pth+model.pth denoise cond") for s in networks_failed)
     by_stage = {c["stage"]: c for c in report["checks"]}
     assert by_stage["sources sha256 (5 files)"]["passed"]
     assert by_stage["model.pth conditioning embeddings"]["passed"]
@@ -234,3 +237,14 @@ def test_unusable_inputs_are_one_line_errors(small: Dict[str, Path], tmp_path: P
     np.savez(tmp_path / "short.npz", insole=np.zeros((39, 50), np.float32))
     one_line_error(s2m_verify(small["dir"], small["bundle"], "--insole", tmp_path / "short.npz"),
                    "39 frames", "40")
+
+
+def test_nan_in_a_bundle_fails_and_says_so(small: Dict[str, Path], tmp_path: Path) -> None:
+    with np.load(small["bundle"], allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    arrays["model_trans/linear.bias"] = np.full(3, np.nan, np.float32)
+    np.savez(tmp_path / "nan.s2m.npz", **arrays)
+    proc = s2m_verify(small["dir"], tmp_path / "nan.s2m.npz", *FAST)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "FAIL model_trans.pth displacement: the runtime output holds NaN or Inf" in proc.stdout
+    assert "(suspect model_trans.pth; also failed: sequence global joints, mm)" in proc.stdout

@@ -72,8 +72,10 @@ class Check:
             return cls(stage, source, None, None, tolerance, False,
                        f"shapes differ: runtime {list(mine.shape)}, reference {list(theirs.shape)}", files)
         err = np.abs(mine - theirs) * scale
+        if not np.all(np.isfinite(err)):
+            where = "runtime" if not np.all(np.isfinite(mine)) else "reference"
+            return cls(stage, source, None, None, tolerance, False, f"the {where} output holds NaN or Inf", files)
         max_abs, mean_abs = float(err.max()), float(err.mean())
-        # NaN anywhere must fail: `max <= tol` is False for NaN, and so is this.
         return cls(stage, source, max_abs, mean_abs, tolerance, bool(max_abs <= tolerance), files=files)
 
 
@@ -95,16 +97,17 @@ class Report:
     def suspects(self) -> List[str]:
         """Checkpoint files whose networks compute something else, by elimination.
 
-        A failing check of one network convicts it. A failing check of two (the conditioned
-        denoiser runs model_prior's layers and model.pth's cross-attention) convicts the one not
-        cleared by its own passing checks at the same input and t, or both if neither is.
+        A failing check of one network convicts it. A failing conditioned denoiser (model_prior's
+        layers plus model.pth's cross-attention) with its unconditioned twin (same input, same t)
+        passing convicts model.pth; with no verdict either way, both. The embeddings check clears
+        nothing here: it does not run the cross-attention weights.
         """
         failed = self.failed
         guilty = {f for c in failed if len(c.files) == 1 for f in c.files}
         for c in failed:
             if len(c.files) > 1 and not guilty.intersection(c.files):
                 cleared = {f for p in self.checks if p.passed and p.source == c.source and len(p.files) == 1
-                           and _t_of(p.stage) in ("", _t_of(c.stage)) for f in p.files}
+                           and _t_of(p.stage) == _t_of(c.stage) for f in p.files}
                 guilty.update(set(c.files) - cleared or c.files)
         return [f for f in CHECKPOINTS if f in guilty]
 
@@ -288,11 +291,14 @@ def sequence_check(ref: Any, refm: Any, model: Model, insole_raw: np.ndarray, st
 # --------------------------------------------------------------------------------------------
 
 
-def _import_reference() -> Any:
+def _import_reference(threads: Optional[int]) -> Any:
     try:
-        import torch  # noqa: F401  (the reference needs it; say so before anything else)
+        import torch  # the reference needs it; say so before anything else
     except ImportError:
         raise WeightsError(INSTALL_HINT) from None
+    if threads is not None:
+        # On a busy machine torch's spinning worker threads can cost 4x; let the user choose.
+        torch.set_num_threads(threads)
     from . import torch_reference
 
     return torch_reference
@@ -301,39 +307,45 @@ def _import_reference() -> Any:
 def verify(model_dir: PathLike, bundle: PathLike, *, insole: Optional[PathLike] = None,
            steps: Optional[int] = None, seed: int = 0, tol_network: float = DEFAULT_TOL_NETWORK,
            tol_mm: float = DEFAULT_TOL_MM, windows: int = DEFAULT_WINDOWS,
-           normalizer: Optional[PathLike] = None) -> Report:
-    """Run every check (module docstring). Raises WeightsError/S2MError for unusable inputs."""
-    ref = _import_reference()
+           normalizer: Optional[PathLike] = None, threads: Optional[int] = None) -> Report:
+    """Run every check (module docstring). Raises WeightsError/S2MError for unusable inputs.
+
+    threads: for both torch and the runtime (default: each its own default).
+    """
+    # Everything a user can get wrong is checked first, before the slow imports and loads.
     model_dir, bundle = Path(model_dir), Path(bundle)
     if not model_dir.is_dir():
         raise WeightsError(f"{model_dir}: not a directory; MODEL_DIR is the authors' checkpoint directory")
-    model = load_model(bundle)
-    norm_path = Path(normalizer) if normalizer is not None else None
-    T = model.diffusion_steps
+    dir_config = _read_dir_config(model_dir)
+    model = load_model(bundle, threads=threads)
+    W, T = model.window, model.diffusion_steps
     steps = T if steps is None else int(steps)
+    if not 1 <= steps <= T:
+        raise WeightsError(f"--steps {steps}: must be between 1 and the model's diffusion_T {T}")
+    recording = None
+    if insole is not None:
+        full = load_insole(insole)
+        recording = full[:sequence_frames(len(full), W, windows)]
+    norm_path = Path(normalizer) if normalizer is not None else None
+    ref = _import_reference(threads)
+
     report = Report(str(model_dir), str(bundle), steps)
     report.checks.append(source_check(model.manifest, model_dir, norm_path))
-    dir_config = _read_dir_config(model_dir)
     report.checks.append(config_check(model.config, dir_config))
     if not report.checks[-1].passed:
         return report  # other sizes: the networks cannot even take the same inputs
-    if not 1 <= steps <= T:
-        raise WeightsError(f"--steps {steps}: must be between 1 and the model's diffusion_T {T}")
-    recording = load_insole(insole) if insole is not None else None  # fail on a bad file before the slow part
     refm = ref.load_model_dir(model_dir, normalizer=norm_path)
     report.checks.append(normalizer_check(model, refm.normalizer))
 
     rng = np.random.default_rng(seed)
-    W = model.window
     c_random = rng.standard_normal((RANDOM_BATCH, W, 50)).astype(F32)
     report.checks += network_checks(ref, refm, model, c_random, "random", tol_network, rng)
     if recording is not None:
-        frames = recording[:sequence_frames(len(recording), W, windows)]
         # Both sides get the same normalized windows: these lines test the networks alone.
-        c_rec = refm.normalizer.normalize_insole(frames).numpy()
+        c_rec = refm.normalizer.normalize_insole(recording).numpy()
         report.checks += network_checks(ref, refm, model, recording_windows(c_rec, W, RANDOM_BATCH),
                                         "recording", tol_network, rng)
-        raw, source = frames, "recording"
+        raw, source = recording, "recording"
     else:
         mean, std = refm.normalizer.insoles_mean.numpy(), refm.normalizer.insoles_std.numpy()
         raw, source = random_insole(mean, std, sequence_frames(10**9, W, max(1, windows)), rng), "random"
@@ -382,7 +394,7 @@ def format_table(report: Report) -> str:
         others = [c.stage.split(" (")[0] for c in failed if not c.files]
         blame = [f"suspect {', '.join(report.suspects())}"] if report.suspects() else []
         blame += [f"also failed: {', '.join(others)}"] if others else []
-        lines.append(f"verify: FAIL: {len(failed)} of {len(report.checks)} checks out of tolerance "
+        lines.append(f"verify: FAIL: {len(failed)} of {len(report.checks)} checks failed "
                      f"({'; '.join(blame)}); do not deploy {report.bundle}")
     else:
         lines.append(f"verify: PASS: all {len(report.checks)} checks within tolerance; "
@@ -418,6 +430,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tol-mm", type=float, default=DEFAULT_TOL_MM, metavar="Y",
                         help="max abs error of the sequence's global joints, mm "
                              f"(default {DEFAULT_TOL_MM:g})")
+    parser.add_argument("--threads", type=int, metavar="N",
+                        help="threads for torch and the runtime (default: theirs; 1 is faster on a busy machine)")
     parser.add_argument("--json", action="store_true", help="print the report as JSON instead of a table")
 
 
@@ -427,12 +441,14 @@ def run(args: argparse.Namespace) -> int:
         raise WeightsError(f"--windows {args.windows}: must be 0 (whole recording) or more")
     if args.windows == 0 and args.insole is None:
         raise WeightsError("--windows 0 means the whole recording: give one with --insole")
+    if args.threads is not None and args.threads < 1:
+        raise WeightsError(f"--threads {args.threads}: must be 1 or more")
     for name in ("tol_network", "tol_mm"):
         if not getattr(args, name) >= 0:
             raise WeightsError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be a number >= 0")
     report = verify(args.model_dir, args.bundle, insole=args.insole, steps=args.steps, seed=args.seed,
                     tol_network=args.tol_network, tol_mm=args.tol_mm, windows=args.windows,
-                    normalizer=args.normalizer)
+                    normalizer=args.normalizer, threads=args.threads)
     print(json.dumps(report.to_json(), indent=1) if args.json else format_table(report))
     return 0 if report.passed else 1
 
