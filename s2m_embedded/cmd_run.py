@@ -18,22 +18,23 @@ Falling behind. A window of W frames is due every hop = W/2 frames: the budget p
 hop / (30 Hz x the input's pace), 1.67 s for W = 100 live (the pace, source seconds per wall
 second, is measured on the samples' clock: an accelerated simulation has less time). When the
 last windows took more than 90% of that budget (their mean), or more than two hops of frames wait
-and that backlog grows, twice in a row, `s2m run` says so on stderr and lowers the sampler steps
-for the next windows to about 70% of the budget (never below --min-steps; never raised again in
-the session). A new Reconstructor with the fewer steps takes over: it is first run on the last W
-frames already published (its output there is discarded, only its root is aligned to the
-published one), so the inpainting chain restarts one window back; the first new pose is flagged
-(outputs.FLAG_STEPS_CHANGED). At --min-steps it only reports that the latency grows; no frame is
-ever skipped.
+and that backlog grows, twice in a row (or one window took over 1.5 budgets), `s2m run` says so
+on stderr and lowers the sampler steps for the next windows to about 70% of the budget (never
+below --min-steps; never raised again in the session). A new Reconstructor with the fewer steps
+takes over: it is first run on the last W frames already published (its output there is
+discarded, only its root is aligned to the published one), so the inpainting chain restarts one
+window back; the first new pose is flagged (outputs.FLAG_STEPS_CHANGED). At --min-steps it only
+reports that the latency grows; while it runs, no frame is ever skipped.
 
 Stopping. SIGINT or SIGTERM (or --duration, or --idle-exit after the input went quiet): the input
-is closed, the samples already received become frames, the window being computed finishes, the
-frames already received are reconstructed and the session end is flushed (the clip-end window),
-then the ring is closed (readers see the end of the stream) and the files are finalised (npz,
-bvh, jsonl; the --record file). Exit status 0. A second signal aborts at once (status 130) and
-leaves only `*.partial` files. `s2m replay RECORD_FILE` later gives the same frames and, unless
-the steps were lowered, the same poses (it takes the model, steps, sampler, seed and gain from the
-recording's header).
+is closed, the samples already received become frames, the window being computed finishes, at
+most one more window's worth of the frames received is reconstructed (all of them unless the
+session was behind; the rest stay in the --record file) and the session end is flushed (the
+clip-end window), then the ring is closed (readers see the end of the stream) and the files are
+finalised (npz, bvh, jsonl; the --record file). Exit status 0. A second signal aborts at once
+(status 130) and leaves only `*.partial` files. `s2m replay RECORD_FILE` later gives the same
+frames and, unless the steps were lowered or frames were left out at the stop, the same poses
+(it takes the model, steps, sampler, seed and gain from the recording's header).
 
 Status line fields: input sample rate (both insoles, and per side), frames per second, samples
 lost (sequence gaps, plus consumer overflows), windows per second, latency from a frame's last
@@ -77,6 +78,7 @@ CLOCK_SPAN_S = 3.0  # the input's pace (source seconds per wall second) is measu
 BEHIND_FRACTION = 0.9  # a window taking more of its budget than this is "behind"
 TARGET_FRACTION = 0.7  # steps are lowered to use about this much of the budget
 STRIKES = 2  # consecutive behind windows before acting
+WAY_OVER_BUDGETS = 1.5  # a single window this many budgets long is acted on at once
 COOLDOWN_WINDOWS = 2  # windows ignored after a change (the new reconstructor's first ones)
 SMOOTHING_WINDOWS = 4  # decisions look at the mean of this many recent windows
 _END = object()  # end of the frame stream
@@ -207,34 +209,36 @@ def _join(parts: List[Motion], emitted: int) -> Motion:
 class StepGovernor:
     """Decides when the session is behind and how many steps to use next (module docstring).
 
-    Window times jitter (other processes, the GIL): decisions use the mean of the last few windows,
-    and a backlog counts only when it grew by more than a hop over them.
+    Window times jitter (other processes, the GIL): decisions use the mean of the last few windows
+    and need two in a row, except for a window over 1.5 budgets, which is acted on at once. A
+    backlog counts only when it grew by more than half a hop over those windows, and not during the
+    first windows (the orientation calibration releases its first second of frames at once).
     """
 
     def __init__(self, steps: int, min_steps: int) -> None:
         self.steps = steps
         self.min_steps = min(min_steps, steps)
         self.strikes = 0
-        self.cooldown = COOLDOWN_WINDOWS  # the first windows follow the calibration burst of frames
+        self.cooldown = COOLDOWN_WINDOWS
         self.at_floor = False
-        self._recent: Deque[Tuple[float, int]] = collections.deque(maxlen=SMOOTHING_WINDOWS)
         self.mean_s = 0.0  # mean time of the recent windows
+        self._recent: Deque[Tuple[float, int]] = collections.deque(maxlen=SMOOTHING_WINDOWS)
 
     def observe(self, window_s: float, budget_s: float, backlog_frames: int, hop: int) -> Optional[int]:
         """After a window: the new step count, or None to keep the current one."""
-        if self.cooldown > 0:
-            self.cooldown -= 1
-            return None
         self._recent.append((window_s, backlog_frames))
-        mean_s = self.mean_s = float(np.mean([w for w, _ in self._recent]))
-        oldest_backlog = self._recent[0][1]
-        growing = backlog_frames > 2 * hop and backlog_frames > oldest_backlog + hop // 2
-        behind = mean_s > BEHIND_FRACTION * budget_s or growing
+        self.mean_s = float(np.mean([w for w, _ in self._recent]))
+        way_over = window_s > WAY_OVER_BUDGETS * budget_s
+        growing = backlog_frames > 2 * hop and backlog_frames > self._recent[0][1] + hop // 2
+        if self.cooldown > 0:  # just started or just changed: only the window time counts
+            self.cooldown -= 1
+            growing = False
+        behind = self.mean_s > BEHIND_FRACTION * budget_s or growing or way_over
         self.strikes = self.strikes + 1 if behind else 0
         self.at_floor = behind and self.steps <= self.min_steps
-        if self.strikes < STRIKES or self.steps <= self.min_steps:
+        if self.steps <= self.min_steps or not (way_over or self.strikes >= STRIKES):
             return None
-        per_step = mean_s / self.steps
+        per_step = (window_s if way_over else self.mean_s) / self.steps
         target = int(TARGET_FRACTION * budget_s / per_step) if per_step > 0 else self.min_steps
         self.steps = max(self.min_steps, min(self.steps - 1, target))
         self.strikes = 0
@@ -261,6 +265,7 @@ class Counters:
     latencies: List[float] = field(default_factory=list)  # since the last status line
     clock_marks: Deque[Tuple[float, int]] = field(default_factory=collections.deque)  # (wall s, sample µs)
     steps: int = 0
+    unreconstructed: int = 0  # frames received after a stop beyond the last window (in --record only)
 
     def mark_clock(self, wall_s: float, t_us: int) -> None:
         """Note the source clock against the wall clock (at most every 50 ms, the last CLOCK_SPAN_S)."""
@@ -597,6 +602,7 @@ def _session(recon: AdaptiveReconstructor, governor: StepGovernor, frames: queue
     backlog: Deque[Tuple[ModelFrame, float]] = collections.deque()
     hop = recon.window // 2
     last_floor_note = 0.0
+    stop_limit: Optional[int] = None  # once stopping: frames past this one are not reconstructed
     while True:
         if duration is not None and time.monotonic() - t_start >= duration:
             stop.set()
@@ -614,6 +620,13 @@ def _session(recon: AdaptiveReconstructor, governor: StepGovernor, frames: queue
                 item = frames.get_nowait()
             except queue.Empty:
                 break
+        if stop.is_set():
+            # Bounded shutdown: at most one more regular window, then the clip-end one.
+            if stop_limit is None:
+                stop_limit = recon.emitted + recon.window
+            while backlog and recon.received + len(backlog) > stop_limit:
+                backlog.pop()
+                counters.unreconstructed += 1
         while backlog:
             n = min(len(backlog), recon.frames_needed())
             chunk = [backlog.popleft() for _ in range(n)]
@@ -656,6 +669,9 @@ def _summary(printer: Printer, signalled: List[str], reader: InputThread, source
     printer(f"stopped ({why}) after {wall_s:.1f} s: {counters.samples} samples, {counters.frames} frames, "
             f"{publisher.published} poses ({publisher.published / FPS:.1f} s), {counters.windows} windows, "
             f"steps {steps}, drops {stats.drops + stats.overflows}, refused {counters.refused}")
+    if counters.unreconstructed:
+        printer(f"stopping while behind: the last {counters.unreconstructed} frames were not reconstructed "
+                "(they are in the --record file, if any)")
     if written:
         printer(f"wrote {', '.join(str(p) for p in written)}")
     if recorder is not None:

@@ -259,16 +259,18 @@ class Model:
     def _run_parts(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int) -> None:
         """The transformer layers on h [B, N, d] in place, split over this model's threads.
 
-        B >= threads: each thread takes whole windows (no synchronisation at all). B = 1 (a live
-        window): each thread takes a block of token rows; everything but self-attention is
-        row-local, so the threads meet once per layer, when every row's keys and values exist.
+        When the windows divide evenly into equal work, each thread takes whole windows (no
+        synchronisation at all). Otherwise (a live window, B = 1, or a guided pair whose
+        conditioned half costs more) each thread takes a block of token rows of every window:
+        everything but self-attention is row-local, so the threads meet once per layer, when
+        every row's keys and values exist.
         """
         B, N, d = h.shape
         n = 1 if self._pool is None else min(self.threads, max(B, N // 64))
         if n == 1:
             self._layers(h, tt, cond, n_cond, slice(0, B), slice(0, N), None, None)
             return
-        if B >= n:
+        if B % n == 0 and n_cond in (0, B):  # equal shares of equal work: whole windows per thread
             parts = [(slice(B * i // n, B * (i + 1) // n), slice(0, N)) for i in range(n)]
             barrier, kv = None, None
         else:

@@ -264,18 +264,17 @@ def test_adaptive_reconstructor_is_the_plain_one_until_the_steps_change(bundles:
 
 def test_step_governor() -> None:
     g = StepGovernor(steps=100, min_steps=10)
-    assert [g.observe(9.0, 1.67, 0, 50) for _ in range(2)] == [None, None]  # start-up cooldown
     assert [g.observe(1.0, 1.67, 0, 50) for _ in range(3)] == [None] * 3  # within budget
-    # slow windows: the mean of the last 4 passes 90% of the budget twice before anything changes
-    assert [g.observe(3.0, 1.67, 0, 50) for _ in range(3)] == [None, None, 46]  # 70% of budget / (2.5 s / 100)
-    assert g.steps == 46
-    assert [g.observe(9.0, 1.67, 0, 50) for _ in range(4)] == [None, None, None, 10]  # cooldown; floor
-    assert [g.observe(9.0, 1.67, 0, 50) for _ in range(4)] == [None] * 4 and g.at_floor
-    # fast windows, but frames pile up: behind all the same
+    # slower windows: the mean of the last 4 must pass 90% of the budget twice before anything changes
+    assert [g.observe(t, 1.67, 0, 50) for t in (2.0, 2.2)] == [None, None]
+    mean = (1.0 + 2.0 + 2.2 + 2.2) / 4
+    assert g.observe(2.2, 1.67, 0, 50) == int(0.7 * 1.67 / (mean / 100)) == g.steps == 63
+    assert g.observe(9.0, 1.67, 0, 50) == 10  # 5 budgets: at once, even in the cooldown; the floor
+    assert [g.observe(9.0, 1.67, 0, 50) for _ in range(3)] == [None] * 3 and g.at_floor
+    # fast windows, but frames pile up: behind all the same (not in the first windows, though:
+    # the orientation calibration hands over its first second of frames at once)
     backlog = StepGovernor(steps=50, min_steps=1)
-    backlog.cooldown = 0
-    assert [backlog.observe(0.1, 1.67, n, 50) for n in (60, 120, 180)] == [None, None, 49]
-    # a backlog being worked off is not
+    assert [backlog.observe(0.1, 1.67, n, 50) for n in (60, 120, 180, 240)] == [None, None, None, 49]
     draining = StepGovernor(steps=50, min_steps=1)
     draining.cooldown = 0
-    assert [draining.observe(0.1, 1.67, n, 50) for n in (300, 250, 200, 150)] == [None] * 4
+    assert [draining.observe(0.1, 1.67, n, 50) for n in (300, 250, 200, 150)] == [None] * 4  # worked off

@@ -205,7 +205,8 @@ def train(args: argparse.Namespace, log: TextIO) -> Dict[str, object]:
     started = time.monotonic()
     data = make_training_data(args.clips, args.clip_seconds, args.seed, log)
     stats = normalizer_stats(data)
-    print(f"data: {args.clips} clips x {args.clip_seconds} s in {time.monotonic() - started:.0f} s", file=log, flush=True)
+    print(f"data: {args.clips} clips x {args.clip_seconds} s in {time.monotonic() - started:.0f} s",
+          file=log, flush=True)
 
     config = model_config(hidden_dim=args.hidden_dim, num_layers=args.num_layers, transformer_n_heads=args.heads,
                           transformer_d_ff=args.d_ff, input_T=args.window, diffusion_T=args.diffusion_T,

@@ -1,0 +1,127 @@
+"""Quality of the bundled demo model on held-out synthetic clips (issue 6, point 4).
+
+    python benchmarks/demo_quality.py [--model BUNDLE] [--clips 8] [--seconds 30] [--steps 20 200]
+                                      [--walks 3] [--walk-seconds 60] [--json results.json]
+
+Measures, with plain integer seeds the training never used (s2m_embedded.demo):
+1. the paper's metrics on `--clips` random-schedule clips (walk, turn, jog, side steps, stops,
+   standing; seeds first_seed, first_seed + 1, ...) at each `--steps`, next to the mean-pose
+   baseline (the training set's mean pose in every frame, on the true root);
+2. the root error after `--walk-seconds` of walking (seeds walk_seed, ...), as a share of the
+   distance travelled; the displacement predictor does not depend on the sampler, so one step
+   count is enough for it.
+Prints each figure against its target (MPJPE_legs <= 8 cm and >= 40 % below the baseline; root
+error <= 10 % of the distance; 20 steps within 1 cm MPJPE of 200).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+from s2m_embedded.demo import default_model_path, evaluate, held_out_clip
+from s2m_embedded.metrics import METRIC_NAMES
+from s2m_embedded.model import Model, load_model
+
+LEGS_TARGET_CM = 8.0
+BASELINE_REDUCTION = 0.40
+ROOT_SHARE_TARGET = 0.10
+STEPS_GAP_CM = 1.0
+
+
+def clip_metrics(model: Model, seeds: Sequence[int], seconds: float, steps: int) -> Dict[str, object]:
+    """Mean of each metric over the clips, and the per-clip rows."""
+    rows = []
+    for seed in seeds:
+        clip = held_out_clip(seconds, seed, window=model.window)
+        r = evaluate(model, clip, steps=steps, seed=seed)
+        rows.append({"seed": seed, **r.metrics, "baseline_MPJPE": r.baseline["MPJPE"],
+                     "baseline_MPJPE_legs": r.baseline["MPJPE_legs"], "seconds": r.seconds_reconstructing})
+        print(f"  steps {steps:3d} seed {seed}: " + " ".join(f"{k} {r.metrics[k]:.2f}" for k in METRIC_NAMES)
+              + f"  (baseline legs {r.baseline['MPJPE_legs']:.2f}; {r.seconds_reconstructing:.1f} s)", flush=True)
+    mean = {k: float(np.mean([row[k] for row in rows])) for k in rows[0] if k != "seed"}
+    return {"mean": mean, "clips": rows}
+
+
+def walk_drift(model: Model, seeds: Sequence[int], seconds: float, steps: int) -> Dict[str, object]:
+    rows = []
+    for seed in seeds:
+        clip = held_out_clip(seconds, seed, [("walk", seconds)], window=model.window)
+        r = evaluate(model, clip, steps=steps, seed=seed)
+        share = r.root_error_m / r.travelled_m
+        rows.append({"seed": seed, "travelled_m": r.travelled_m, "error_m": r.root_error_m, "share": share,
+                     "MRPE_cm": r.metrics["MRPE"]})
+        print(f"  walk seed {seed}: travelled {r.travelled_m:.1f} m, final root error {r.root_error_m:.2f} m "
+              f"({100 * share:.1f} %)", flush=True)
+    return {"mean_share": float(np.mean([r["share"] for r in rows])),
+            "max_share": float(np.max([r["share"] for r in rows])), "walks": rows}
+
+
+def verdict(ok: bool) -> str:
+    return "PASS" if ok else "MISS"
+
+
+def summarize(results: Dict[str, object], steps: Sequence[int]) -> List[str]:
+    lines = []
+    by_steps = results["clips"]
+    for s in steps:
+        m = by_steps[str(s)]["mean"]
+        lines.append(f"steps {s:3d}: " + " · ".join(f"{k} {m[k]:.2f}" for k in METRIC_NAMES)
+                     + f" | mean-pose baseline MPJPE {m['baseline_MPJPE']:.2f},"
+                     + f" MPJPE_legs {m['baseline_MPJPE_legs']:.2f}"
+                     + f" | {m['seconds']:.1f} s per clip")
+    first = by_steps[str(steps[0])]["mean"]
+    legs, base = first["MPJPE_legs"], first["baseline_MPJPE_legs"]
+    reduction = 1.0 - legs / base
+    lines.append(f"{verdict(legs <= LEGS_TARGET_CM)} MPJPE_legs {legs:.2f} cm (target <= {LEGS_TARGET_CM} cm, "
+                 f"{steps[0]} steps)")
+    lines.append(f"{verdict(reduction >= BASELINE_REDUCTION)} {100 * reduction:.0f} % below the mean-pose baseline "
+                 f"{base:.2f} cm (target >= {100 * BASELINE_REDUCTION:.0f} %)")
+    walk = results["walk"]
+    lines.append(f"{verdict(walk['max_share'] <= ROOT_SHARE_TARGET)} root error after the walks: mean "
+                 f"{100 * walk['mean_share']:.1f} %, worst {100 * walk['max_share']:.1f} % of the distance "
+                 f"(target <= {100 * ROOT_SHARE_TARGET:.0f} %)")
+    if "20" in by_steps and "200" in by_steps:
+        gap = by_steps["20"]["mean"]["MPJPE"] - by_steps["200"]["mean"]["MPJPE"]
+        lines.append(f"{verdict(abs(gap) <= STEPS_GAP_CM)} MPJPE 20 steps - 200 steps = {gap:+.2f} cm "
+                     f"(target within {STEPS_GAP_CM} cm)")
+    return lines
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default=str(default_model_path()), help="bundle (default: the bundled demo model)")
+    p.add_argument("--clips", type=int, default=8)
+    p.add_argument("--seconds", type=float, default=30.0)
+    p.add_argument("--first-seed", type=int, default=1000)
+    p.add_argument("--steps", type=int, nargs="+", default=[20, 200])
+    p.add_argument("--walks", type=int, default=3)
+    p.add_argument("--walk-seconds", type=float, default=60.0)
+    p.add_argument("--walk-seed", type=int, default=2000)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--json", help="also write the results here")
+    args = p.parse_args(argv)
+    model = load_model(args.model, threads=args.threads)
+    started = time.perf_counter()
+    seeds = list(range(args.first_seed, args.first_seed + args.clips))
+    results: Dict[str, object] = {"model": args.model, "clips": {}, "seconds": args.seconds}
+    for s in args.steps:
+        results["clips"][str(s)] = clip_metrics(model, seeds, args.seconds, s)  # type: ignore[index]
+    walk_seeds = list(range(args.walk_seed, args.walk_seed + args.walks))
+    results["walk"] = walk_drift(model, walk_seeds, args.walk_seconds, args.steps[0])
+    lines = summarize(results, args.steps)
+    results["summary"] = lines
+    results["wall_s"] = time.perf_counter() - started
+    print("\n".join(lines))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

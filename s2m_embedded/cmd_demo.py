@@ -1,0 +1,57 @@
+"""`s2m demo`: reconstruct a held-out synthetic walk with the bundled demo model.
+
+    s2m demo [-o DIR] [--steps N] [--seconds S] [--seed S]
+
+Needs nothing but this package: the walk and its insole readings are synthesised
+(firmware_bridge.synthetic, seeds the demo model never trained on), reconstructed from the insole
+readings alone, and compared with the synthetic ground truth. Writes DIR/demo.bvh (the
+reconstruction), DIR/truth.bvh (the ground truth) and DIR/demo.npz (poses, insole input,
+ground-truth `joints`, metrics); prints the paper's metrics.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import TextIO
+
+from .demo import DEFAULT_SECONDS, DEFAULT_SEED, DEFAULT_STEPS, DemoResult, run_demo, segment_summary
+from .metrics import format_metrics
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("-o", "--out", default="s2m-demo", metavar="DIR",
+                        help="directory for demo.bvh, truth.bvh and demo.npz (default: ./s2m-demo)")
+    parser.add_argument("--steps", type=int, default=DEFAULT_STEPS,
+                        help=f"respaced DDPM steps per window, 1..200 (default {DEFAULT_STEPS}; 200 is the "
+                             "authors' full chain)")
+    parser.add_argument("--seconds", type=float, default=DEFAULT_SECONDS,
+                        help=f"length of the synthetic walk (default {DEFAULT_SECONDS:g} s)")
+    parser.add_argument("--seed", type=int, default=DEFAULT_SEED,
+                        help=f"held-out seed: the walker, the walk and the sampler noise (default {DEFAULT_SEED})")
+    parser.add_argument("--model", metavar="BUNDLE", help="another .s2m.npz bundle (default: the bundled demo model)")
+    parser.add_argument("--threads", type=int, default=None, help="compute threads (default: all cores)")
+
+
+def report(result: DemoResult, out: TextIO) -> None:
+    clip, motion = result.clip, result.motion
+    info = motion.info
+    duration = len(clip.t) / clip.fps
+    print(f"synthetic walk (held out): {duration:.1f} s, {len(clip.t)} frames, height {clip.height:.2f} m: "
+          f"{segment_summary(clip)}", file=out)
+    print(f"reconstructed from the insoles in {result.seconds_reconstructing:.1f} s "
+          f"({duration / max(result.seconds_reconstructing, 1e-9):.1f}x real time): {info['windows']} windows, "
+          f"{info['steps']} {info['sampler']} steps", file=out)
+    print(f"metrics vs ground truth: {format_metrics(result.metrics)}", file=out)
+    print(f"mean-pose baseline:      MPJPE {result.baseline['MPJPE']:.2f} cm · "
+          f"MPJPE_legs {result.baseline['MPJPE_legs']:.2f} cm", file=out)
+    share = 100.0 * result.root_error_m / max(result.travelled_m, 1e-9)
+    print(f"root: travelled {result.travelled_m:.1f} m, final error {result.root_error_m:.2f} m ({share:.1f} %)",
+          file=out)
+    print("wrote " + ", ".join(str(p) for p in result.files), file=out)
+
+
+def run(args: argparse.Namespace) -> int:
+    result = run_demo(args.out, steps=args.steps, seconds=args.seconds, seed=args.seed, model_path=args.model,
+                      threads=args.threads)
+    report(result, sys.stdout)
+    return 0
