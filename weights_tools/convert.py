@@ -24,7 +24,8 @@ from .errors import WeightsError
 CONVERTER_VERSION = "1.0"
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """The sha256 the manifest records for each source file."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -121,12 +122,12 @@ def convert(model_dir: str | Path, output: str | Path, normalizer: str | Path | 
             if v.dtype.kind == "f" and not np.all(np.isfinite(v)):
                 problems.append(f"{net}: {k} holds NaN or Inf")
         arrays[net] = {k: v.astype(np.float32) for k, v in tensors.items()}
-        sources[path.name] = {"sha256": _sha256(path), "bytes": path.stat().st_size}
+        sources[path.name] = {"sha256": file_sha256(path), "bytes": path.stat().st_size}
     if problems:
         shown = "; ".join(problems[:12]) + (f"; and {len(problems) - 12} more" if len(problems) > 12 else "")
         raise WeightsError(f"{model_dir}: checkpoints do not match copy_config.json: {shown}")
-    sources[normalizer.name] = {"sha256": _sha256(normalizer), "bytes": normalizer.stat().st_size}
-    sources["copy_config.json"] = {"sha256": _sha256(model_dir / "copy_config.json")}
+    sources[normalizer.name] = {"sha256": file_sha256(normalizer), "bytes": normalizer.stat().st_size}
+    sources["copy_config.json"] = {"sha256": file_sha256(model_dir / "copy_config.json")}
     manifest = {
         "config": config,
         "normalizer": norm,

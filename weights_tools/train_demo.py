@@ -297,7 +297,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--d-ff", type=int, default=256)
     p.add_argument("--window", type=int, default=100)
     p.add_argument("--diffusion-T", type=int, default=200)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (on a shared 2-core machine 1 ran 2-3x "
+                   "faster than 2)")
     p.add_argument("--log-every", type=int, default=25)
     p.add_argument("--save-every", type=int, default=500)
     return p.parse_args(argv)

@@ -22,7 +22,6 @@ on installs without the `parity` extra.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -36,6 +35,7 @@ from s2m_embedded.model import Model
 from s2m_embedded.noise import RecordedNoise
 from s2m_embedded.sequence import reconstruct
 
+from .convert import file_sha256
 from .errors import WeightsError
 
 F32 = np.float32
@@ -178,14 +178,6 @@ def recording_windows(c_norm: np.ndarray, window: int, count: int) -> np.ndarray
 # --------------------------------------------------------------------------------------------
 # Checks
 # --------------------------------------------------------------------------------------------
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def source_check(manifest: Dict[str, Any], model_dir: Path, normalizer: Optional[Path]) -> Check:
