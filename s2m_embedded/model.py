@@ -64,15 +64,30 @@ def _fold_norm(p: Dict[str, np.ndarray], norm: str, w_t: np.ndarray, b: np.ndarr
     return np.ascontiguousarray(g[:, None] * w_t, F32), (b + beta @ w_t).astype(F32)
 
 
+_workspace = threading.local()
+
+
+def _scratch(shape: Tuple[int, ...], tag: str) -> np.ndarray:
+    """A per-thread float32 buffer reused across steps: fresh large arrays cost page faults."""
+    bufs = _workspace.__dict__.setdefault("bufs", {})
+    buf = bufs.get((tag, shape))
+    if buf is None:
+        buf = bufs[(tag, shape)] = np.empty(shape, F32)
+    return buf
+
+
 def _gelu(x: np.ndarray) -> np.ndarray:
     """Exact GELU in place.  [..., n] -> [..., n]"""
-    scratch = np.empty((3,) + x.shape, F32)
-    return gelu_(x, scratch[0], scratch[1], scratch[2])
+    s = _scratch((3,) + x.shape, "gelu")
+    return gelu_(x, s[0], s[1], s[2])
 
 
 def _standardize(x: np.ndarray) -> np.ndarray:
-    """LayerNorm without affine (folded into the next linear).  [..., d] -> [..., d]"""
-    return standardize_(x, np.empty(x.shape, F32))
+    """LayerNorm without affine (folded into the next linear).  [..., d] -> [..., d]
+
+    The result lives in a per-thread buffer: every caller consumes it at once (a matmul).
+    """
+    return standardize_(x, _scratch(x.shape, "norm"))
 
 
 def _attend(q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -188,7 +203,7 @@ class Model:
         self.params = arrays  # the authors' names, float32, untouched
         self.path = path
         self.threads = max(1, threads if threads is not None else default_threads())
-        # our own threads split each denoising step; BLAS then runs single-threaded inside them
+        # our own threads split each step; BLAS runs single-threaded inside them (see blas.py)
         self._pool = ThreadPoolExecutor(self.threads - 1) if self.threads > 1 and blas.controllable() else None
         self._prior = _prepare_prior(arrays["model_prior"], arrays["model"], self.config)
         self._cond = _prepare_cond(arrays["model"], self.config)
@@ -268,7 +283,8 @@ class Model:
         B, N, d = h.shape
         n = 1 if self._pool is None else min(self.threads, max(B, N // 64))
         if n == 1:
-            self._layers(h, tt, cond, n_cond, slice(0, B), slice(0, N), None, None)
+            with blas.single_threaded():  # one thread means one core, BLAS included
+                self._layers(h, tt, cond, n_cond, slice(0, B), slice(0, N), None, None)
             return
         if B % n == 0 and n_cond in (0, B):  # equal shares of equal work: whole windows per thread
             parts = [(slice(B * i // n, B * (i + 1) // n), slice(0, N)) for i in range(n)]
@@ -308,7 +324,8 @@ class Model:
             attn = layer["attn"]
             H = attn["heads"]
             e = d // H
-            qkv = _standardize(own).reshape(b * n, d) @ attn["in_w"] + attn["in_b"]  # [b n, 3d]
+            qkv = _standardize(own).reshape(b * n, d) @ attn["in_w"]  # [b n, 3d]
+            qkv += attn["in_b"]
             qkv = qkv.reshape(b, n, 3, H, e).transpose(2, 0, 3, 1, 4)  # [3, b, H, n, e] view
             q = np.ascontiguousarray(qkv[0])
             if kv is None:  # this thread has every row of its windows
@@ -321,14 +338,17 @@ class Model:
             own += layer["step_bias"][tt[bs]][:, None, :]  # out_proj bias + linear_tmp(t_emb)
             if c_part is not None:
                 own[:c_end] += self._control(layer, l, own[:c_end], c_part)
-            u = _standardize(own).reshape(b * n, d) @ layer["w1"] + layer["b1"]
-            own += (_gelu(u) @ layer["w2"] + layer["b2"]).reshape(b, n, d)
+            u = _standardize(own).reshape(b * n, d) @ layer["w1"]  # [b n, d] -> [b n, d_ff]
+            u += layer["b1"]
+            own += (_gelu(u) @ layer["w2"]).reshape(b, n, d)
+            own += layer["b2"]
 
     def _control(self, layer: Dict[str, Any], l: int, h: np.ndarray, cond: Condition) -> np.ndarray:
         """Cross-attention to the insole embeddings; head i sees component i only.  [b, n, d] -> [b, n, d]"""
         b, n, d = h.shape
         dk = d // bundle.CROSS_HEADS
-        q = _standardize(h).reshape(b * n, d) @ layer["q_w"] + layer["q_b"]
+        q = _standardize(h).reshape(b * n, d) @ layer["q_w"]
+        q += layer["q_b"]
         q = np.ascontiguousarray(q.reshape(b, n, bundle.CROSS_HEADS, dk).transpose(0, 2, 1, 3))  # [b, 8, n, dk]
         o = _attend(q, cond.keys[l], cond.values[l])  # [b, 8, n, dk]
         return (_heads_to_rows(o) @ layer["o_w"]).reshape(b, n, d)
