@@ -223,7 +223,10 @@ class Model:
     # ---- conditioning: once per window --------------------------------------------------
     def condition(self, c_norm: np.ndarray) -> Condition:
         """Insole embeddings and cross-attention keys/values.  c_norm [B, W, 50] normalized."""
-        c = self._check_insole(c_norm)
+        with blas.single_threaded():  # a pool of BLAS threads collapses on a busy board
+            return self._condition(self._check_insole(c_norm))
+
+    def _condition(self, c: np.ndarray) -> Condition:
         P = self._cond
         B, W, _ = c.shape
         emb = np.empty((B, 8, W, P["d"]), F32)
@@ -356,7 +359,10 @@ class Model:
     # ---- the displacement predictor: once per window ------------------------------------
     def displacement(self, c_norm: np.ndarray) -> np.ndarray:
         """Normalized root displacement [B, W, 3] from c_norm [B, W, 50] (post-norm encoder layer)."""
-        c = self._check_insole(c_norm)
+        with blas.single_threaded():
+            return self._displacement(self._check_insole(c_norm))
+
+    def _displacement(self, c: np.ndarray) -> np.ndarray:
         P = self._trans
         B, W, _ = c.shape
         (w0, b0), (w2, b2) = P["emb0"], P["emb2"]

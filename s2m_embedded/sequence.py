@@ -173,8 +173,13 @@ def _check_insole(insole_raw: np.ndarray, where: str = "insole") -> np.ndarray:
 
 def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = None, sampler: str = "ddpm",
                 w: float = 1.0, seed: int = 0, noise: Optional[NoiseSource] = None,
-                vertical_th: bool = False, batch: int = 8) -> Motion:
-    """Reconstruct a whole recorded sequence: insole_raw [F, 50] dataset units -> exactly F poses."""
+                vertical_th: bool = False, batch: Optional[int] = None) -> Motion:
+    """Reconstruct a whole recorded sequence: insole_raw [F, 50] dataset units -> exactly F poses.
+
+    `batch` windows are denoised together (default: one per thread of the model; larger
+    batches stop fitting the caches and are slower per window, measured by `s2m bench`).
+    """
+    batch = max(1, batch or model.threads)
     raw = _check_insole(insole_raw)
     W = model.window
     plans = plan_windows(len(raw), W)
