@@ -112,6 +112,9 @@ class DemoResult:
 def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: int = DEFAULT_STEPS, seed: int = 0,
              sampler: str = "ddpm") -> DemoResult:
     """Reconstruct `clip` from its insole readings and score it against its ground truth."""
+    if not 1 <= steps <= model.diffusion_steps:  # the sequence loop reads 0 / None as the full chain
+        raise S2MError(f"--steps {steps}: use 1..{model.diffusion_steps} respaced steps "
+                       f"({model.diffusion_steps} is the authors' full chain)")
     started = time.perf_counter()
     motion = reconstruct(model, clip.insole, steps=steps, sampler=sampler, seed=seed)
     took = time.perf_counter() - started

@@ -13,13 +13,13 @@ import os
 
 import numpy as np
 
-LN_EPS = 1e-5
+LN_EPS = 1e-5  # torch.nn.LayerNorm default, used by every norm of the authors' networks
 # NumPy cannot set the CPU's flush-to-zero mode, and arithmetic on subnormal floats (below
 # 1.2e-38, what exp() of anything under -87 gives) is ~100x slower on x86 and ARM alike; so
 # exponents are floored at -80. exp(-80) = 1.8e-35: invisible next to the 1 of a softmax row's
 # maximum or of GELU's x.
 EXP_FLOOR = np.float32(-80.0)
-EXP_SAFE = 80.0  # |s| below this: exp(s) is a normal float32 and sums of thousands stay finite  # torch.nn.LayerNorm default, used by every norm of the authors' networks
+EXP_SAFE = 80.0  # |s| below this: exp(s) is a normal float32 and sums of thousands stay finite
 
 # Normal upper tail Q(a) = phi(a) * t * P(t), t = 1 / (1 + p a), a >= 0: the classic five-term
 # approximation of the normal distribution (Abramowitz & Stegun 26.2.17, |error| < 7.5e-8,
@@ -27,6 +27,17 @@ EXP_SAFE = 80.0  # |s| below this: exp(s) is a normal float32 and sums of thousa
 _P = 0.2316419
 _B = np.array([0.319381530, -0.356563782, 1.781477937, -1.821255978, 1.330274429]) / math.sqrt(2 * math.pi)
 _B32 = [np.float32(b) for b in _B]
+
+
+_ONES: dict = {}
+
+
+def _ones(n: int) -> np.ndarray:
+    """A float32 column of n ones: row sums as a BLAS matrix-vector product."""
+    col = _ONES.get(n)
+    if col is None:
+        col = _ONES[n] = np.ones((n, 1), np.float32)
+    return col
 
 
 def gelu_(x: np.ndarray, a: np.ndarray, t: np.ndarray, poly: np.ndarray) -> np.ndarray:
@@ -60,7 +71,8 @@ def standardize_(x: np.ndarray, out: np.ndarray) -> np.ndarray:
     The affine part (gamma, beta) is folded into the linear layer that follows every norm.
     """
     d = x.shape[-1]
-    mean = x.mean(axis=-1, keepdims=True)
+    mean = np.matmul(x, _ones(d))  # BLAS matvec: row sums, ~4x faster than .mean(-1)
+    mean *= np.float32(1.0 / d)
     np.subtract(x, mean, out=out)
     var = np.einsum("...i,...i->...", out, out)[..., None]  # sum of squares without a temporary
     var *= np.float32(1.0 / d)
@@ -80,14 +92,13 @@ def softmax_rows_(s: np.ndarray, bound: float = float("inf")) -> np.ndarray:
     s, the most expensive part of a softmax in NumPy) is skipped. The result is the same
     softmax up to rounding.
     """
-    if bound < EXP_SAFE:
-        np.exp(s, out=s)
-        return s.sum(axis=-1, keepdims=True)
-    m = s.max(axis=-1, keepdims=True)
-    np.subtract(s, m, out=s)
-    np.maximum(s, EXP_FLOOR, out=s)  # exp(-80) = 1.8e-35 stays a normal float32 (see EXP_FLOOR)
+    if bound >= EXP_SAFE:
+        m = s.max(axis=-1, keepdims=True)
+        np.subtract(s, m, out=s)
+        np.maximum(s, EXP_FLOOR, out=s)  # exp(-80) = 1.8e-35 stays a normal float32 (see EXP_FLOOR)
     np.exp(s, out=s)
-    return s.sum(axis=-1, keepdims=True)
+    return np.matmul(s, _ones(s.shape[-1]))  # row sums: a BLAS matvec is ~4x faster than .sum(-1)
+
 
 
 def dot_bound(q: np.ndarray, k: np.ndarray) -> float:

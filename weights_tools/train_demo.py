@@ -40,7 +40,13 @@ from firmware_bridge import synthetic
 from weights_tools.convert import convert
 from weights_tools.errors import WeightsError
 from weights_tools.random_model import model_config, save_normalizer
-from weights_tools.torch_reference import RefModels, authors_normalizer_id, build_networks, ddpm_tables
+from weights_tools.torch_reference import (
+    RefModels,
+    authors_normalizer_id,
+    build_networks,
+    ddpm_tables,
+    load_model_dir,
+)
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_BUNDLE = REPO / "s2m_embedded" / "data" / "demo.s2m.npz"
@@ -52,6 +58,7 @@ WARMUP_STEPS = 100
 FINAL_LR_FRACTION = 0.1
 MIN_STD = 1e-6
 SAVE_RESERVE_S = 30.0
+STAGE_SEED_STRIDE = 7919
 
 
 @dataclass
@@ -193,6 +200,22 @@ def save_model_dir(models: RefModels, stats: Dict[str, torch.Tensor], out: Path)
     return norm_id
 
 
+def continue_from(models: RefModels, init: Path, stats: Dict[str, torch.Tensor]) -> int:
+    """Load the weights of an earlier run into `models`; returns this run's stage (the earlier one's + 1).
+
+    The earlier run must have the same sizes and the same training data (same normalizer id)."""
+    earlier = load_model_dir(init)
+    if earlier.dims != models.dims:
+        raise WeightsError(f"{init}: sizes {earlier.dims} differ from this run's {models.dims}; "
+                           "pass the same --hidden-dim/--num-layers/... as the run it continues")
+    if earlier.normalizer.id != authors_normalizer_id(stats):
+        raise WeightsError(f"{init}: trained on other data (normalizer id {earlier.normalizer.id}); "
+                           "pass the same --seed, --clips and --clip-seconds as that run")
+    for mine, theirs in zip(models.networks().values(), earlier.networks().values()):
+        mine.load_state_dict(theirs.state_dict())
+    return int(earlier.config.get("train_stage", 0)) + 1
+
+
 # ---------------------------------------------------------------------------------- training
 
 
@@ -214,6 +237,11 @@ def train(args: argparse.Namespace, log: TextIO) -> Dict[str, object]:
     config.update(seed=args.seed, batch_size=args.batch, p_uncond=P_UNCOND, transformer_dropout=0.0,
                   train_data=f"synthetic: {args.clips} clips x {args.clip_seconds} s, dataset_seed({args.seed}, i)")
     models = build_networks(config)
+    stage = 0
+    if args.init:
+        stage = continue_from(models, Path(args.init), stats)
+        config.update(train_stage=stage, init_from=str(args.init))
+        models.config.update(train_stage=stage, init_from=str(args.init))
     denoiser_params = list(models.prior.parameters()) + list(models.control.parameters())
     trans_params = list(models.trans.parameters())
     for net in models.networks().values():
@@ -221,8 +249,9 @@ def train(args: argparse.Namespace, log: TextIO) -> Dict[str, object]:
     opt_pose = torch.optim.Adam(denoiser_params, lr=args.lr)
     opt_trans = torch.optim.Adam(trans_params, lr=args.lr)
     alpha_bars = ddpm_tables(args.diffusion_T).alpha_bars
-    sample = BatchSampler(data, stats, args.window, args.seed)
-    generator = torch.Generator().manual_seed(args.seed + 1)
+    # a continued run draws other windows and noise than the run it continues
+    sample = BatchSampler(data, stats, args.window, args.seed + STAGE_SEED_STRIDE * stage)
+    generator = torch.Generator().manual_seed(args.seed + 1 + STAGE_SEED_STRIDE * stage)
     clip_value = float(config["clip_grad_value"])
 
     train_start = time.monotonic()
@@ -283,6 +312,7 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m weights_tools.train_demo", description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True, help="model directory to write (the authors' layout)")
     p.add_argument("--bundle", default=str(DEFAULT_BUNDLE), help="converted bundle to write ('' for none)")
+    p.add_argument("--init", help="continue from the weights of an earlier run's --out directory")
     p.add_argument("--minutes", type=float, default=30.0, help="wall-clock cap on the whole run")
     p.add_argument("--steps", type=int, default=100000, help="optimiser steps (the lr schedule spans "
                    "whichever of --steps and --minutes ends first)")
@@ -311,14 +341,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
               f"{args.window} frames", file=sys.stderr)
         return 2
     log = sys.stdout
-    summary = train(args, log)
-    print(json.dumps({k: summary[k] for k in ("steps", "train_minutes", "final")}), file=log, flush=True)
-    if args.bundle:
-        try:
-            manifest = convert(args.out, args.bundle)
-        except WeightsError as e:
-            print(f"train_demo: error: {e}", file=sys.stderr)
-            return 2
+    try:
+        summary = train(args, log)
+        print(json.dumps({k: summary[k] for k in ("steps", "train_minutes", "final")}), file=log, flush=True)
+        manifest = convert(args.out, args.bundle) if args.bundle else None
+    except WeightsError as e:
+        print(f"train_demo: error: {e}", file=sys.stderr)
+        return 2
+    if manifest is not None:
         size = Path(args.bundle).stat().st_size
         print(f"wrote {args.bundle}: {sum(manifest['parameters'].values())} parameters, {size / 1e6:.2f} MB",
               file=log, flush=True)
