@@ -18,14 +18,13 @@ converter checks checkpoints against it and the runtime checks bundles against i
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any, Dict, List, Tuple
 
 import numpy as np
 
+from .atomic import atomic_file
 from .errors import S2MError
 
 FORMAT_NAME = "s2m-bundle"
@@ -151,16 +150,8 @@ def write(path: str | Path, manifest: Dict[str, Any], arrays: Dict[str, Dict[str
     manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, **manifest}
     flat = {f"{net}/{k}": np.ascontiguousarray(v, np.float32) for net, a in arrays.items() for k, v in a.items()}
     flat[MANIFEST_KEY] = np.frombuffer(json.dumps(manifest, sort_keys=True).encode(), np.uint8)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".partial", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **flat)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(path, "wb", what="bundle") as f:
+        np.savez(f, **flat)
 
 
 def read(path: str | Path) -> Tuple[Dict[str, Any], Dict[str, Dict[str, np.ndarray]]]:

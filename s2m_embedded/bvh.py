@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, TextIO, Tuple, Union
 
 import numpy as np
 
+from .atomic import atomic_file
 from .errors import S2MError
 from .skeleton import (
     JOINT_NAMES,
@@ -486,26 +486,8 @@ def motion_table(joints: np.ndarray, skeleton: Skeleton, rotation_order: str = "
 
 
 def _write_atomically(path: Path, write: Callable[[TextIO], None]) -> None:
-    """Write through a temporary file in the same folder, then rename it over path: a reader sees the
-    old file or the whole new one, never a part."""
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as e:
-        raise S2MError(f"{path}: cannot write the BVH file ({e.strerror}); check that the folder exists "
-                       "and is writable") from None
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as out:
-            write(out)
-            out.flush()
-            os.fsync(out.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_file(path, "w", what="BVH file") as out:
+        write(out)
 
 
 def write_bvh(path: PathLike, joints: np.ndarray, fps: float = 30.0,

@@ -23,12 +23,12 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import tempfile
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Sequence, TextIO, Union
+from typing import Any, Dict, List, Optional, Sequence, TextIO, Union
 
 import numpy as np
 
+from .atomic import atomic_file
 from .bvh import write_bvh
 from .errors import S2MError
 from .sequence import Motion
@@ -77,28 +77,6 @@ def check_outputs(paths: Sequence[Union[str, Path]]) -> List[Path]:
             raise S2MError(f"-o {path}: given twice")
         out.append(path)
     return out
-
-
-@contextlib.contextmanager
-def atomic_file(path: Path, mode: str = "wb") -> Iterator[Any]:
-    """A temporary file beside `path`, renamed over it when the block succeeds, removed if it fails."""
-    folder = path.parent if str(path.parent) else Path(".")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    except OSError as e:
-        raise S2MError(f"{path}: cannot write ({e.strerror}); check that the folder is writable") from None
-    try:
-        text = "b" not in mode
-        with os.fdopen(fd, mode, **({"encoding": "utf-8", "newline": "\n"} if text else {})) as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def _frame_times(n: int, fps: float, start: int = 0) -> np.ndarray:
