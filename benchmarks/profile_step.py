@@ -1,0 +1,71 @@
+"""Where one denoising step's time goes, at the authors' config (d 256, W 100, T 200), one thread.
+
+Times each stage of `Model._layers` in isolation on the same shapes (B = 1 live window), so the
+note on a missed target can say where the time goes. Run: python benchmarks/profile_step.py
+"""
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from s2m_embedded import blas
+from s2m_embedded.cmd_bench import AUTHORS_CONFIG, random_bundle
+from s2m_embedded.model import _attend, _gelu, _heads_to_rows, _standardize, load_model
+
+
+def best_ms(f, n: int = 100) -> float:
+    f()
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            f()
+        best = min(best, (time.perf_counter() - t0) / n * 1e3)
+    return best
+
+
+def main() -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        m = load_model(random_bundle(Path(tmp) / "b.s2m.npz", AUTHORS_CONFIG), threads=1)
+    rng = np.random.default_rng(0)
+    L = m._prior["layers"][0]
+    A = L["attn"]
+    N, d, H = 300, 256, A["heads"]
+    e = d // H
+    x = rng.standard_normal((1, 100, 63)).astype(np.float32)
+    c = rng.standard_normal((1, 100, 50)).astype(np.float32)
+    cond = m.condition(c)
+    h = rng.standard_normal((1, N, d)).astype(np.float32)
+    y = _standardize(h).reshape(N, d).copy()
+    qkv = y @ A["in_w"]
+    q, k, v = np.ascontiguousarray(qkv.reshape(1, N, 3, H, e).transpose(2, 0, 3, 1, 4)) * np.float32(0.3)
+    o = _attend(q, k, v)
+    u = y @ L["w1"]
+    qc = np.ascontiguousarray((y @ L["q_w"]).reshape(1, N, 8, d // 8).transpose(0, 2, 1, 3))
+    with blas.single_threaded():
+        stages = {
+            "LayerNorm (x3)": 3 * best_ms(lambda: _standardize(h)),
+            "self-attn in_proj [300x256]@[256x768]": best_ms(lambda: y @ A["in_w"]),
+            "self-attn softmax(QK^T)V, 4 heads": best_ms(lambda: _attend(q, k, v)),
+            "self-attn out_proj": best_ms(lambda: _heads_to_rows(o) @ A["out_w"]),
+            "cross-attn Q proj": best_ms(lambda: y @ L["q_w"]),
+            "cross-attn softmax(QK^T)V, 8 heads": best_ms(lambda: _attend(qc, cond.keys[0], cond.values[0])),
+            "cross-attn out proj": best_ms(lambda: y @ L["o_w"]),
+            "FFN linear1 [300x256]@[256x512]": best_ms(lambda: y @ L["w1"]),
+            "FFN exact GELU [300x512]": best_ms(lambda: _gelu(u.copy())),
+            "FFN linear2": best_ms(lambda: u @ L["w2"]),
+        }
+        total_layer = sum(stages.values())
+        step = best_ms(lambda: m.denoise(x, 50, cond), 30)
+    print("one layer, one thread (ms):")
+    for k_, v_ in stages.items():
+        print(f"  {k_:<42} {v_:6.3f}  {v_ / total_layer:5.1%}")
+    print(f"  {'sum per layer':<42} {total_layer:6.3f}")
+    print(f"whole step (2 layers + embeddings), one thread: {step:.2f} ms")
+
+
+if __name__ == "__main__":
+    main()
