@@ -192,6 +192,12 @@ def _prepare_trans(p: Dict[str, np.ndarray], cfg: Dict[str, Any]) -> Dict[str, A
     }
 
 
+def _wanted_rows(N: int, keep_from: int) -> np.ndarray:
+    """Token rows (3 parts of W frames each) of frames keep_from.. of every part."""
+    W = N // 3
+    return np.concatenate([np.arange(p * W + keep_from, (p + 1) * W) for p in range(3)])
+
+
 class Model:
     """A loaded Step2Motion model. Thread-compatible: calls may run concurrently on one Model."""
 
@@ -242,12 +248,15 @@ class Model:
 
     # ---- the denoiser: once per diffusion step ------------------------------------------
     def denoise(self, x_t: np.ndarray, t: int | np.ndarray, cond: Optional[Condition],
-                uncond_rows: int = 0) -> np.ndarray:
+                uncond_rows: int = 0, keep_from: int = 0) -> np.ndarray:
         """Predicted x0 [B, W, 63] from x_t [B, W, 63] at integer step(s) t in 1..T.
 
         cond=None runs the unconditioned network (no cross-attention at all). With
         `uncond_rows` = U > 0, the last U rows of x_t run unconditioned and the first B - U with
         `cond` (of batch B - U): the guided sampler's two passes as one batched call.
+        `keep_from` = f > 0: only frames f.. of the prediction are wanted (the sampler overwrites
+        the inpainted ones before they are used); every frame still feeds the attention, but
+        the last layer and the output heads skip the other frames' rows, which come back 0.
         """
         x = np.asarray(x_t, F32)
         P = self._prior
@@ -258,6 +267,8 @@ class Model:
         if tt.min() < 1 or tt.max() > P["T"]:
             raise S2MError(f"denoise: t must be in 1..{P['T']}, got {t}")
         n_cond = 0 if cond is None else B - uncond_rows
+        if not 0 <= keep_from < W:
+            raise S2MError(f"denoise: keep_from {keep_from} must be in 0..{W - 1}")
         if cond is not None and cond.batch != n_cond:
             raise S2MError(f"denoise: condition has batch {cond.batch}, x_t rows to condition {n_cond}")
         d = P["d"]
@@ -266,15 +277,17 @@ class Model:
             np.matmul(x[:, :, lo:hi], w_t, out=h[:, i])  # [B, W, k] -> [B, W, d]
             h[:, i] += bias_pe
         h = h.reshape(B, 3 * W, d)
-        self._run_parts(h, tt, cond, n_cond)
+        self._run_parts(h, tt, cond, n_cond, keep_from)
         h = h.reshape(B, 3, W, d)
-        out = np.empty((B, W, 63), F32)
+        out = np.zeros((B, W, 63), F32)
+        f = keep_from
         for i, (lo, hi, w_t, b) in enumerate(P["out"]):
-            np.matmul(h[:, i], w_t, out=out[:, :, lo:hi])
-            out[:, :, lo:hi] += b
+            np.matmul(h[:, i, f:], w_t, out=out[:, f:, lo:hi])
+            out[:, f:, lo:hi] += b
         return out
 
-    def _run_parts(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int) -> None:
+    def _run_parts(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int,
+                   keep_from: int = 0) -> None:
         """The transformer layers on h [B, N, d] in place, split over this model's threads.
 
         When the windows divide evenly into equal work, each thread takes whole windows (no
@@ -287,20 +300,24 @@ class Model:
         n = 1 if self._pool is None else min(self.threads, max(B, N // 64))
         if n == 1:
             with blas.single_threaded():  # one thread means one core, BLAS included
-                self._layers(h, tt, cond, n_cond, slice(0, B), slice(0, N), None, None)
+                self._layers(h, tt, cond, n_cond, slice(0, B), slice(0, N), None, None,
+                             _wanted_rows(N, keep_from), None)
             return
+        wanted = _wanted_rows(N, keep_from)  # token rows the last layer must compute
         if B % n == 0 and n_cond in (0, B):  # equal shares of equal work: whole windows per thread
-            parts = [(slice(B * i // n, B * (i + 1) // n), slice(0, N)) for i in range(n)]
+            parts = [(slice(B * i // n, B * (i + 1) // n), slice(0, N), wanted) for i in range(n)]
             barrier, kv = None, None
         else:
-            parts = [(slice(0, B), slice(N * i // n, N * (i + 1) // n)) for i in range(n)]
+            parts = [(slice(0, B), slice(N * i // n, N * (i + 1) // n),
+                      wanted[len(wanted) * i // n: len(wanted) * (i + 1) // n]) for i in range(n)]
             barrier = threading.Barrier(n)
             L, H = len(self._prior["layers"]), self._prior["layers"][0]["attn"]["heads"]
-            kv = np.empty((L, 2, B, H, N, d // H), F32)  # per layer, so no thread overwrites keys in use
+            # per layer, so no thread overwrites keys in use; plus the last layer's normalized rows
+            kv = (np.empty((L, 2, B, H, N, d // H), F32), np.empty((B, N, d), F32))
 
-        def work(bs: slice, rs: slice) -> None:
+        def work(bs: slice, rs: slice, share: np.ndarray) -> None:
             try:
-                self._layers(h, tt, cond, n_cond, bs, rs, barrier, kv)
+                self._layers(h, tt, cond, n_cond, bs, rs, barrier, kv, wanted, share)
             except BaseException:
                 if barrier is not None:
                     barrier.abort()  # never leave the other threads waiting
@@ -317,34 +334,72 @@ class Model:
                 raise e
 
     def _layers(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int, bs: slice,
-                rs: slice, barrier: Optional[threading.Barrier], kv: Optional[np.ndarray]) -> None:
-        """Rows `rs` of windows `bs` of h [B, N, d] through every layer, in place."""
+                rs: slice, barrier: Optional[threading.Barrier], shared: Optional[Tuple[np.ndarray, np.ndarray]],
+                wanted: np.ndarray, share: Optional[np.ndarray]) -> None:
+        """Rows `rs` of windows `bs` of h [B, N, d] through every layer, in place.
+
+        With `shared` (threads split the rows of the same windows), keys and values go to the
+        shared buffers and the threads meet before attending. The last layer computes only the
+        `wanted` rows (this thread's `share` of them when rows are split).
+        """
         own = h[bs, rs]  # [b, n, d] view: this thread's rows
         b, n, d = own.shape
         c_end = max(0, min(bs.stop, n_cond) - bs.start)  # own windows [0, c_end) are conditioned
         c_part = None if c_end == 0 else cond.take(slice(bs.start, bs.start + c_end))  # type: ignore[union-attr]
-        for l, layer in enumerate(self._prior["layers"]):
+        layers = self._prior["layers"]
+        for l, layer in enumerate(layers):
             attn = layer["attn"]
             H = attn["heads"]
             e = d // H
-            qkv = _standardize(own).reshape(b * n, d) @ attn["in_w"]  # [b n, 3d]
-            qkv += attn["in_b"]
-            qkv = qkv.reshape(b, n, 3, H, e).transpose(2, 0, 3, 1, 4)  # [3, b, H, n, e] view
-            q = np.ascontiguousarray(qkv[0])
-            if kv is None:  # this thread has every row of its windows
-                k, v = np.ascontiguousarray(qkv[1]), np.ascontiguousarray(qkv[2])
+            partial = l == len(layers) - 1 and len(wanted) < h.shape[1]
+            y = _standardize(own).reshape(b * n, d)
+            if not partial:
+                qkv = y @ attn["in_w"]  # [b n, 3d]
+                qkv += attn["in_b"]
+            else:  # keys and values of every row, queries later for the wanted rows only
+                qkv = y @ attn["in_w"][:, d:]  # [b n, 2d]
+                qkv += attn["in_b"][d:]
+            qkv = qkv.reshape(b, n, -1, H, e).transpose(2, 0, 3, 1, 4)  # [3 or 2, b, H, n, e] view
+            kv_at = 1 if not partial else 0
+            if shared is None:  # this thread has every row of its windows
+                k, v = np.ascontiguousarray(qkv[kv_at]), np.ascontiguousarray(qkv[kv_at + 1])
             else:
-                kv[l, :, bs, :, rs] = qkv[1:]
+                kv, ybuf = shared
+                kv[l, :, bs, :, rs] = qkv[kv_at:]
+                if partial:
+                    ybuf[bs, rs] = y.reshape(b, n, d)
                 barrier.wait()  # type: ignore[union-attr]  # all rows' keys and values are in
                 k, v = kv[l, 0, bs], kv[l, 1, bs]
-            own += (_heads_to_rows(_attend(q, k, v)) @ attn["out_w"]).reshape(b, n, d)
-            own += layer["step_bias"][tt[bs]][:, None, :]  # out_proj bias + linear_tmp(t_emb)
-            if c_part is not None:
-                own[:c_end] += self._control(layer, l, own[:c_end], c_part)
-            u = _standardize(own).reshape(b * n, d) @ layer["w1"]  # [b n, d] -> [b n, d_ff]
-            u += layer["b1"]
-            own += (_gelu(u) @ layer["w2"]).reshape(b, n, d)
-            own += layer["b2"]
+            if not partial:
+                q = np.ascontiguousarray(qkv[0])
+                self._row_block(own, q, k, v, layer, l, tt[bs], c_end, c_part)
+                continue
+            rows = wanted if shared is None else share  # type: ignore[assignment]
+            ys = (y.reshape(b, n, d) if shared is None else shared[1][bs])[:, rows]  # [b, r, d]
+            q = ys.reshape(-1, d) @ attn["in_w"][:, :d]
+            q += attn["in_b"][:d]
+            q = np.ascontiguousarray(q.reshape(b, len(rows), H, e).transpose(0, 2, 1, 3))
+            block = h[bs][:, rows] if shared is not None else own[:, rows]  # a copy: fancy index
+            self._row_block(block, q, k, v, layer, l, tt[bs], c_end, c_part)
+            if shared is not None:
+                h[bs, rows] = block
+            else:
+                own[:, rows] = block
+
+    def _row_block(self, rows: np.ndarray, q: np.ndarray, k: np.ndarray, v: np.ndarray, layer: Dict[str, Any],
+                   l: int, tt: np.ndarray, c_end: int, c_part: Optional[Condition]) -> None:
+        """One layer on a block of token rows [b, r, d] in place, from their queries q [b, H, r, e]
+        and every row's keys and values: self-attention, timestep, insole control, FFN."""
+        b, r, d = rows.shape
+        attn = layer["attn"]
+        rows += (_heads_to_rows(_attend(q, k, v)) @ attn["out_w"]).reshape(b, r, d)
+        rows += layer["step_bias"][tt][:, None, :]  # out_proj bias + linear_tmp(t_emb)
+        if c_part is not None:
+            rows[:c_end] += self._control(layer, l, rows[:c_end], c_part)
+        u = _standardize(rows).reshape(b * r, d) @ layer["w1"]  # [b r, d] -> [b r, d_ff]
+        u += layer["b1"]
+        rows += (_gelu(u) @ layer["w2"]).reshape(b, r, d)
+        rows += layer["b2"]
 
     def _control(self, layer: Dict[str, Any], l: int, h: np.ndarray, cond: Condition) -> np.ndarray:
         """Cross-attention to the insole embeddings; head i sees component i only.  [b, n, d] -> [b, n, d]"""

@@ -112,10 +112,12 @@ class _Sampler:
         x = np.stack([self.noise(p.index, 0) for p in plans]).astype(F32)
         traj = np.empty((self.steps, W, 63), F32)
         regular = [b for b, p in enumerate(plans) if b > 0 and p.overlap == W // 2]
+        # inpainted frames' predictions are overwritten before use: the network skips them
+        keep_from = min(p.overlap for p in plans)
         for k, t in enumerate(self.sched.timesteps):
             self._inpaint(x, plans, regular, carry, k)
             traj[k] = x[-1]
-            x0 = self._predict(x, int(t), cond, guided)
+            x0 = self._predict(x, int(t), cond, guided, keep_from)
             z = np.stack([self.noise(p.index, k + 1) for p in plans])
             x = self.sched.step(x0, int(t), x, z)
         return x, traj
@@ -133,11 +135,11 @@ class _Sampler:
                 src = x[b - 1] if b > 0 else carry[k]  # type: ignore[index]
                 x[b, : p.overlap] = src[W - p.overlap:]
 
-    def _predict(self, x: np.ndarray, t: int, cond: Condition, guided: bool) -> np.ndarray:
+    def _predict(self, x: np.ndarray, t: int, cond: Condition, guided: bool, keep_from: int) -> np.ndarray:
         if not guided:
-            return self.model.denoise(x, t, cond)
+            return self.model.denoise(x, t, cond, keep_from=keep_from)
         B = x.shape[0]
-        both = self.model.denoise(np.concatenate([x, x]), t, cond, uncond_rows=B)  # one batched call
+        both = self.model.denoise(np.concatenate([x, x]), t, cond, uncond_rows=B, keep_from=keep_from)
         cond_pred, uncond = both[:B], both[B:]
         return uncond + F32(self.w) * (cond_pred - uncond)
 
