@@ -1,6 +1,7 @@
 """`s2m bench`: sampler speed at the authors' config, against the PyTorch reference when installed.
 
-Figures: ms per denoising step and seconds per live window (one window, B = 1), the live
+Figures: ms per denoising step and seconds per live window (a steady-state window: B = 1,
+its first half inpainted from the previous one, conditioning included), the live
 real-time factor (window time against the 1.67 s a 50-frame hop lasts at 30 Hz; below 1 keeps
 up), offline throughput on a 60 s sequence (seconds of motion per second), and this process's
 peak RSS. The torch side runs in a subprocess (`weights_tools.torch_baseline`) on the same
@@ -59,11 +60,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _time_window(model, steps: int, c: np.ndarray, repeats: int) -> float:
+    """Seconds for one live window in steady state: a window after the first, whose first half
+    is inpainted from its predecessor (conditioning included), at B = 1."""
     core = _Sampler(model, steps, "ddpm", 1.0, _noise(model))
+    half = model.window // 2
+    _, carry = core.run([WindowPlan(0, 0, 0)], c, None)
     best = float("inf")
-    for _ in range(repeats):
+    for i in range(repeats):
         t0 = time.perf_counter()
-        core.run([WindowPlan(0, 0, 0)], c, None)
+        core.run([WindowPlan(1 + i, half, half)], c, carry)
         best = min(best, time.perf_counter() - t0)
     return best
 
