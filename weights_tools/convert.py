@@ -33,7 +33,8 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _read_config(model_dir: Path) -> Dict[str, Any]:
+def read_config(model_dir: Path, check: bool = True) -> Dict[str, Any]:
+    """MODEL_DIR/copy_config.json as a dict; with `check`, refused unless this runtime can run it."""
     path = model_dir / "copy_config.json"
     try:
         config = json.loads(path.read_text())
@@ -42,7 +43,9 @@ def _read_config(model_dir: Path) -> Dict[str, Any]:
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise WeightsError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(config, dict):
-        raise WeightsError(f"{path}: a JSON object expected")
+        raise WeightsError(f"{path}: a JSON object of the authors' config keys expected")
+    if not check:
+        return config
     try:
         bundle.check_config(config, str(path))
     except S2MError as e:
@@ -83,7 +86,7 @@ def convert(model_dir: str | Path, output: str | Path, normalizer: str | Path | 
     model_dir = Path(model_dir)
     if not model_dir.is_dir():
         raise WeightsError(f"{model_dir}: not a directory; give the authors' model directory")
-    config = _read_config(model_dir)
+    config = read_config(model_dir)
     if normalizer is None:
         name = config.get("normalizer", "default")
         normalizer = model_dir / f"normalizer_{name}.pth"

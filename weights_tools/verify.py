@@ -35,7 +35,7 @@ from s2m_embedded.model import Model
 from s2m_embedded.noise import RecordedNoise
 from s2m_embedded.sequence import reconstruct
 
-from .convert import file_sha256
+from .convert import file_sha256, read_config
 from .errors import WeightsError
 
 F32 = np.float32
@@ -308,7 +308,7 @@ def verify(model_dir: PathLike, bundle: PathLike, *, insole: Optional[PathLike] 
     model_dir, bundle = Path(model_dir), Path(bundle)
     if not model_dir.is_dir():
         raise WeightsError(f"{model_dir}: not a directory; MODEL_DIR is the authors' checkpoint directory")
-    dir_config = _read_dir_config(model_dir)
+    dir_config = read_config(model_dir, check=False)
     model = load_model(bundle, threads=threads)
     W, T = model.window, model.diffusion_steps
     steps = T if steps is None else int(steps)
@@ -343,24 +343,6 @@ def verify(model_dir: PathLike, bundle: PathLike, *, insole: Optional[PathLike] 
         raw, source = random_insole(mean, std, sequence_frames(10**9, W, max(1, windows)), rng), "random"
     report.checks.append(sequence_check(ref, refm, model, raw, steps, source, tol_mm, rng))
     return report
-
-
-def _read_dir_config(model_dir: Path) -> Dict[str, Any]:
-    path = model_dir / "copy_config.json"
-    try:
-        config = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise WeightsError(f"{path}: missing; MODEL_DIR must be the authors' model directory") from None
-    except (ValueError, UnicodeDecodeError) as e:
-        raise WeightsError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(config, dict):
-        raise WeightsError(f"{path}: a JSON object of the authors' config keys expected")
-    return config
-
-
-# --------------------------------------------------------------------------------------------
-# Output
-# --------------------------------------------------------------------------------------------
 
 
 def _number(x: Optional[float]) -> str:
