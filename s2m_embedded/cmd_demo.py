@@ -22,8 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--out", default="s2m-demo", metavar="DIR",
                         help="directory for demo.bvh, truth.bvh and demo.npz (default: ./s2m-demo)")
     parser.add_argument("--steps", type=int, default=DEFAULT_STEPS,
-                        help=f"respaced DDPM steps per window, 1..200 (default {DEFAULT_STEPS}; 200 is the "
-                             "authors' full chain)")
+                        help=f"respaced DDPM steps per window, 1..diffusion_T (default {DEFAULT_STEPS}; "
+                             "diffusion_T, 1000 for the demo model, is the full chain)")
     parser.add_argument("--seconds", type=float, default=DEFAULT_SECONDS,
                         help=f"length of the synthetic walk (default {DEFAULT_SECONDS:g} s)")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED,

@@ -1,6 +1,6 @@
 """The embedded default: the bundled demo model and a held-out synthetic walk to run it on.
 
-`data/demo.s2m.npz` is a small Step2Motion model (d = 128, 2 layers, T = 200) trained on
+`data/demo.s2m.npz` is a small Step2Motion model (d = 128, 2 layers, T = 1000) trained on
 synthetic clips by `weights_tools/train_demo.py` (see weights_tools/TRAINING.md). Its training
 clips come from 3-word seeds (`firmware_bridge.synthetic.dataset_seed`); everything here uses
 plain integer seeds below 2**32, which never produce a training clip, so the demo and the
@@ -29,7 +29,7 @@ from .outputs import atomic_file, npz_arrays
 from .sequence import Motion, reconstruct
 
 DEMO_BUNDLE = "demo.s2m.npz"
-DEFAULT_STEPS = 20  # respaced DDPM steps: within 1 cm MPJPE of the full 200 (TRAINING.md), 10x faster
+DEFAULT_STEPS = 20  # respaced DDPM steps: as accurate as 200 (TRAINING.md) and 10x faster
 DEFAULT_SECONDS = 30.0
 DEFAULT_SEED = 1
 SEED_LIMIT = 2**32  # larger integers could spell a training seed's words (synthetic.dataset_seed)

@@ -46,7 +46,7 @@ def test_bundle_is_shipped_small_and_loads():
     assert path.stat().st_size <= MAX_BUNDLE_BYTES
     model = load_model(path)
     cfg = model.config
-    assert (cfg["hidden_dim"], cfg["num_layers"], cfg["input_T"], cfg["diffusion_T"]) == (128, 2, 100, 200)
+    assert (cfg["hidden_dim"], cfg["num_layers"], cfg["input_T"], cfg["diffusion_T"]) == (128, 2, 100, 1000)
     assert model.manifest["normalizer_id"] == model.normalizer.id
     # Trained, not random: the insole conditioning moves the prediction well away from the unconditioned one.
     clip = synthetic.make_clip(4.0, 7)
@@ -121,9 +121,9 @@ def test_quick_quality_on_a_held_out_clip():
     model = demo.load_default_model()
     clip = demo.held_out_clip(10.0, 11, demo.demo_segments(10.0))
     r = demo.evaluate(model, clip, steps=10, seed=11)
-    assert r.metrics["MPJPE_legs"] < 12.0
-    assert r.metrics["MPJPE_legs"] < 0.75 * r.baseline["MPJPE_legs"]
-    assert r.root_error_m < 0.3 * r.travelled_m
+    assert r.metrics["MPJPE_legs"] < 8.0  # about 4 cm measured
+    assert r.metrics["MPJPE_legs"] < 0.6 * r.baseline["MPJPE_legs"]
+    assert r.root_error_m < 0.15 * r.travelled_m
 
 
 def test_held_out_seeds_are_plain_integers_below_2_32():

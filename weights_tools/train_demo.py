@@ -10,16 +10,21 @@ The authors' recipe (REFERENCE §4), on synthetic clips (firmware_bridge.synthet
 - every window rotated by a random angle about the vertical axis: the root displacement, the 21
   root-relative joints and both world-frame accelerations turn together; angular rates are in the
   IMU frame and pressures, force and CoP in the insole frame, so they stay as they are;
+- T = 1000 instead of the authors' 200 (a config value, not the recipe): the authors' beta range
+  linspace(1e-4, 0.02, T) leaves alpha_bar_T = 0.13 at T = 200, so every training input still
+  shows x0 while sampling starts from pure noise; at T = 1000 alpha_bar_T = 4e-5 (TRAINING.md);
 - Adam at the authors' lr 1e-3 (peak; a short warm-up, then a cosine decay to 10 % over the run,
   ours, because a 30-minute run cannot afford the authors' 500 epochs), gradients clipped at the
-  config's clip_grad_value; torch and batch sampling seeded by --seed.
+  config's clip_grad_value; torch and batch sampling seeded by --seed; `--bf16` runs the matrix
+  products in bfloat16 autocast (weights, optimiser and losses stay float32).
 
 Seed split: training clip i is `make_clip(clip_seconds, synthetic.dataset_seed(seed, i))`, a
 3-word seed that no plain integer seed below 2**32 equals; the demo and every held-out
 measurement use plain integer seeds (s2m_embedded.demo), so they never see a training clip.
 
 Output: the authors' model directory (copy_config.json, model_prior.pth, model.pth,
-model_trans.pth, normalizer_default.pth), `train_log.jsonl`, and the bundle converted by the
+model_trans.pth, normalizer_default.pth), `train_log.jsonl` (the loss lines also printed on
+stdout), `train_summary.json`, and the bundle converted by the
 same code as `s2m-convert OUT -o BUNDLE` (default: s2m_embedded/data/demo.s2m.npz).
 """
 from __future__ import annotations
@@ -166,13 +171,13 @@ def denoiser_loss(models: RefModels, alpha_bars: torch.Tensor, c_norm: torch.Ten
     x_t = ab.sqrt() * x0 + (1.0 - ab).sqrt() * noise
     keep = (torch.rand((b, 1, 1), generator=generator) >= P_UNCOND).float()  # c_mask per window
     cond_emb = models.control(c_norm, keep)  # [B, 8, W, d]
-    x0_pred = models.prior(x_t, t, models.control.controls(cond_emb))
+    x0_pred = models.prior(x_t, t, models.control.controls(cond_emb)).float()  # float32 loss under autocast
     return (x0_pred - x0).abs().mean()
 
 
 def displacement_loss(models: RefModels, c_norm: torch.Tensor, disp: torch.Tensor) -> tuple:
     """(MSE + 0.001 x MSE of the cumulative sum over the window, plain MSE) on normalized displacement [B, W, 3]."""
-    pred = models.trans(c_norm)
+    pred = models.trans(c_norm).float()  # the cumulative sum needs float32 under autocast
     mse = ((pred - disp) ** 2).mean()
     path = ((pred.cumsum(1) - disp.cumsum(1)) ** 2).mean()
     return mse + CUMSUM_WEIGHT * path, mse
@@ -200,6 +205,14 @@ def save_model_dir(models: RefModels, stats: Dict[str, torch.Tensor], out: Path)
     return norm_id
 
 
+def data_keys(clips: int, clip_seconds: float, seed: int) -> Dict[str, str]:
+    """The config's data keys, naming the synthetic clips instead of the authors' UnderPressure files."""
+    train = f"synthetic: {clips} clips x {clip_seconds} s, make_clip(..., dataset_seed({seed}, i))"
+    held_out = "synthetic, held out: plain integer seeds (s2m_embedded.demo)"
+    return {"train_data": train, "prior_train_data": train, "val_data": held_out, "prior_val_data": held_out,
+            "test_data": held_out, "prior_test_data": held_out}
+
+
 def continue_from(models: RefModels, init: Path, stats: Dict[str, torch.Tensor]) -> int:
     """Load the weights of an earlier run into `models`; returns this run's stage (the earlier one's + 1).
 
@@ -225,6 +238,7 @@ def train(args: argparse.Namespace, log: TextIO) -> Dict[str, object]:
     torch.manual_seed(args.seed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "train_log.jsonl").write_text("")
     started = time.monotonic()
     data = make_training_data(args.clips, args.clip_seconds, args.seed, log)
     stats = normalizer_stats(data)
@@ -235,7 +249,7 @@ def train(args: argparse.Namespace, log: TextIO) -> Dict[str, object]:
                           transformer_d_ff=args.d_ff, input_T=args.window, diffusion_T=args.diffusion_T,
                           name="s2m_demo")
     config.update(seed=args.seed, batch_size=args.batch, p_uncond=P_UNCOND, transformer_dropout=0.0,
-                  train_data=f"synthetic: {args.clips} clips x {args.clip_seconds} s, dataset_seed({args.seed}, i)")
+                  **data_keys(args.clips, args.clip_seconds, args.seed))
     models = build_networks(config)
     stage = 0
     if args.init:
@@ -269,12 +283,14 @@ def train(args: argparse.Namespace, log: TextIO) -> Dict[str, object]:
             for group in opt.param_groups:
                 group["lr"] = lr
         c_norm, pose_norm = sample(args.batch)
-        loss_pose = denoiser_loss(models, alpha_bars, c_norm, pose_norm[..., 3:], generator)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+            loss_pose = denoiser_loss(models, alpha_bars, c_norm, pose_norm[..., 3:], generator)
         opt_pose.zero_grad(set_to_none=True)
         loss_pose.backward()
         torch.nn.utils.clip_grad_value_(denoiser_params, clip_value)
         opt_pose.step()
-        loss_trans, mse = displacement_loss(models, c_norm, pose_norm[..., :3])
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+            loss_trans, mse = displacement_loss(models, c_norm, pose_norm[..., :3])
         opt_trans.zero_grad(set_to_none=True)
         loss_trans.backward()
         torch.nn.utils.clip_grad_value_(trans_params, clip_value)
@@ -288,6 +304,8 @@ def train(args: argparse.Namespace, log: TextIO) -> Dict[str, object]:
                    "l1_x0": round(mean[0], 5), "trans_loss": round(mean[1], 5), "trans_mse": round(mean[2], 5)}
             history.append(row)
             print(json.dumps(row), file=log, flush=True)
+            with open(out / "train_log.jsonl", "a") as f:
+                f.write(json.dumps(row) + "\n")
         if step % args.save_every == 0:
             _save(models, stats, out)
     for net in models.networks().values():
@@ -326,9 +344,13 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--heads", type=int, default=4)
     p.add_argument("--d-ff", type=int, default=256)
     p.add_argument("--window", type=int, default=100)
-    p.add_argument("--diffusion-T", type=int, default=200)
+    p.add_argument("--diffusion-T", type=int, default=1000,
+                   help="diffusion steps T (default 1000: with the authors' beta range, T = 200 leaves "
+                        "sqrt(alpha_bar_T) = 0.37 of x0 in x_T; TRAINING.md)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (on a shared 2-core machine 1 ran 2-3x "
                    "faster than 2)")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the matrix products (weights "
+                   "and optimiser stay float32; about 1.3x faster on CPUs with AMX)")
     p.add_argument("--log-every", type=int, default=25)
     p.add_argument("--save-every", type=int, default=500)
     return p.parse_args(argv)
