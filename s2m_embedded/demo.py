@@ -21,11 +21,12 @@ import numpy as np
 
 from firmware_bridge import synthetic
 
+from .atomic import atomic_file
 from .bvh import write_bvh
 from .errors import S2MError
 from .metrics import compute_metrics, mpjpe, mpjpe_legs
 from .model import Model, load_model
-from .outputs import atomic_file, npz_arrays
+from .outputs import npz_arrays
 from .sequence import Motion, reconstruct
 
 DEMO_BUNDLE = "demo.s2m.npz"
