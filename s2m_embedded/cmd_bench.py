@@ -19,7 +19,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Tuple
 
 import numpy as np
 
@@ -59,18 +59,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", help="also write the figures to this JSON file")
 
 
-def _time_window(model, steps: int, c: np.ndarray, repeats: int) -> float:
+def _time_window(model, steps: int, c: np.ndarray, repeats: int) -> Tuple[float, float]:
     """Seconds for one live window in steady state: a window after the first, whose first half
-    is inpainted from its predecessor (conditioning included), at B = 1."""
+    is inpainted from its predecessor (conditioning included), at B = 1. (best, median) of
+    `repeats` windows: the best is the machine's speed, the median what a busy board sees."""
     core = _Sampler(model, steps, "ddpm", 1.0, _noise(model))
     half = model.window // 2
     _, carry = core.run([WindowPlan(0, 0, 0)], c, None)
-    best = float("inf")
+    times = []
     for i in range(repeats):
         t0 = time.perf_counter()
         core.run([WindowPlan(1 + i, half, half)], c, carry)
-        best = min(best, time.perf_counter() - t0)
-    return best
+        times.append(time.perf_counter() - t0)
+    return min(times), float(np.median(times))
 
 
 def _noise(model):
@@ -89,16 +90,17 @@ def run(args: argparse.Namespace) -> int:
     W, hop_s = model.window, model.window / 2 / 30.0
     rng = np.random.default_rng(0)
     c = rng.standard_normal((1, W, 50)).astype(np.float32)
-    _time_window(model, 3, c, 1)  # warm-up: thread pool, BLAS buffers
+    _time_window(model, 3, c, 2)  # warm-up: thread pool, BLAS buffers
     res: Dict[str, Any] = {"config": {k: cfg[k] for k in bundle.REQUIRED_CONFIG}, "threads": threads,
                            "live": {}, "offline": {}}
     print(f"s2m bench: d={cfg['hidden_dim']} layers={cfg['num_layers']} W={W} T={cfg['diffusion_T']}, "
           f"{threads} threads, numpy {np.__version__}", flush=True)
     for steps in steps_list:
-        s = _time_window(model, steps, c, 2 if steps <= 50 else 1)
-        res["live"][str(steps)] = {"s_per_window": s, "ms_per_step": s / steps * 1e3, "rtf": s / hop_s}
-        print(f"  live    {steps:>4} steps: {s / steps * 1e3:7.2f} ms/step  {s:6.3f} s/window  "
-              f"real-time factor {s / hop_s:5.2f} (hop {hop_s:.2f} s)", flush=True)
+        s, med = _time_window(model, steps, c, max(3, 600 // steps))
+        res["live"][str(steps)] = {"s_per_window": s, "ms_per_step": s / steps * 1e3, "rtf": s / hop_s,
+                                   "median_ms_per_step": med / steps * 1e3}
+        print(f"  live    {steps:>4} steps: {s / steps * 1e3:7.2f} ms/step (median {med / steps * 1e3:5.2f})  "
+              f"{s:6.3f} s/window  real-time factor {s / hop_s:5.2f} (hop {hop_s:.2f} s)", flush=True)
     n = int(round(args.offline_seconds * 30))
     n = W + ((n - W) // (W // 2)) * (W // 2)  # same frames as the torch loop (which needs the hop grid)
     raw = (model.normalizer.insoles_mean + model.normalizer.insoles_std
@@ -135,13 +137,21 @@ def _torch_side(res: Dict[str, Any], cfg: Dict[str, Any], steps_list: List[int],
         return
     tb = json.loads(proc.stdout.strip().splitlines()[-1])
     res["torch"] = tb
-    for steps, v in tb["live"].items():
-        ours = res["live"].get(steps)
-        ratio = v["ms_per_step"] / ours["ms_per_step"] if ours else float("nan")
-        print(f"  torch live    {steps:>4} steps: {v['ms_per_step']:7.2f} ms/step  {v['s_per_window']:6.3f} s/window"
-              f"  -> numpy is {ratio:.2f}x faster")
-    for steps, v in tb["offline"].items():
-        ours = res["offline"].get(steps)
-        ratio = ours["motion_s_per_s"] / v["motion_s_per_s"] if ours else float("nan")
-        print(f"  torch offline {steps:>4} steps: {v['seconds']:6.2f} s = {v['motion_s_per_s']:6.2f} s of motion "
-              f"per s  -> numpy is {ratio:.2f}x faster")
+    res["ratios"] = {}
+    for mode, label in (("authors", "insole embedding in every step, as the authors' forward"),
+                        ("hoisted", "insole embedding once per window")):
+        print(f"  torch {tb['torch']}, {tb['threads']} threads, {label}:")
+        ratios: Dict[str, Any] = {"live": {}, "offline": {}}
+        for steps, v in tb[mode]["live"].items():
+            ours = res["live"].get(steps)
+            ratio = v["ms_per_step"] / ours["ms_per_step"] if ours else float("nan")
+            ratios["live"][steps] = ratio
+            print(f"    live    {steps:>4} steps: {v['ms_per_step']:7.2f} ms/step  {v['s_per_window']:6.3f} s/window"
+                  f"  -> numpy {ratio:.2f}x faster")
+        for steps, v in tb[mode]["offline"].items():
+            ours = res["offline"].get(steps)
+            ratio = ours["motion_s_per_s"] / v["motion_s_per_s"] if ours else float("nan")
+            ratios["offline"][steps] = ratio
+            print(f"    offline {steps:>4} steps: {v['seconds']:6.2f} s = {v['motion_s_per_s']:6.2f} s of motion "
+                  f"per s  -> numpy {ratio:.2f}x faster")
+        res["ratios"][mode] = ratios

@@ -13,7 +13,6 @@ heads, 8 cross-attention heads (one per insole component), dk = d / 8.
 from __future__ import annotations
 
 import threading
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Optional, Tuple
@@ -21,6 +20,8 @@ from typing import Any, Dict, Optional, Tuple
 import numpy as np
 
 from . import blas, bundle
+from .allocator import keep_freed_memory
+from .crew import Crew, Rendezvous
 from .errors import S2MError
 from .kernels import default_threads, dot_bound, gelu_, softmax_rows_, standardize_
 from .normalizer import Normalizer
@@ -91,21 +92,19 @@ def _standardize(x: np.ndarray) -> np.ndarray:
 
 
 def _attend(q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """softmax(q k^T) v, the scale already in q.  q [b, h, Nq, e], k, v [b, h, Nk, e] -> [b, h, Nq, e].
+    """softmax(q k^T) v per head, the scale already in q, heads concatenated per token.
 
-    k, v must be C-contiguous (k enters as a transposed view, which BLAS takes as is).
+    q [b, h, Nq, e], k, v [b, h, Nk, e] -> [b Nq, h e]. q, k, v may be strided views of a
+    packed projection (BLAS reads them in place); the heads' outputs are written straight into
+    token-major rows, so no transposed copy is made on either side.
     """
+    b, h, nq, e = q.shape
     s = np.matmul(q, k.swapaxes(-1, -2))  # [b, h, Nq, Nk]
     sums = softmax_rows_(s, dot_bound(q, k))
-    o = np.matmul(s, v)
+    out = np.empty((b, nq, h, e), F32)
+    o = np.matmul(s, v, out=out.transpose(0, 2, 1, 3))  # [b, h, Nq, e] view of the rows
     o /= sums  # normalise the small [Nq, e] product rather than the [Nq, Nk] weights
-    return o
-
-
-def _heads_to_rows(o: np.ndarray) -> np.ndarray:
-    """[b, h, n, e] -> [b n, h e]: heads concatenated per token."""
-    b, h, n, e = o.shape
-    return o.transpose(0, 2, 1, 3).reshape(b * n, h * e)
+    return out.reshape(b * nq, h * e)
 
 
 def _mha(p: Dict[str, Any], x: np.ndarray) -> np.ndarray:
@@ -113,8 +112,8 @@ def _mha(p: Dict[str, Any], x: np.ndarray) -> np.ndarray:
     b, N, d = x.shape
     H = p["heads"]
     qkv = x.reshape(b * N, d) @ p["in_w"] + p["in_b"]  # [b N, 3d]
-    q, k, v = np.ascontiguousarray(qkv.reshape(b, N, 3, H, d // H).transpose(2, 0, 3, 1, 4))  # [b, H, N, e] each
-    return (_heads_to_rows(_attend(q, k, v)) @ p["out_w"]).reshape(b, N, d)
+    q, k, v = qkv.reshape(b, N, 3, H, d // H).transpose(2, 0, 3, 1, 4)  # [b, H, N, e] views
+    return (_attend(q, k, v) @ p["out_w"]).reshape(b, N, d)
 
 
 def _prepare_mha(p: Dict[str, np.ndarray], prefix: str, norm: Optional[str], heads: int) -> Dict[str, Any]:
@@ -209,8 +208,9 @@ class Model:
         self.params = arrays  # the authors' names, float32, untouched
         self.path = path
         self.threads = max(1, threads if threads is not None else default_threads())
+        keep_freed_memory()  # the step's temporaries are reused, not page-faulted in again
         # our own threads split each step; BLAS runs single-threaded inside them (see blas.py)
-        self._pool = ThreadPoolExecutor(self.threads - 1) if self.threads > 1 and blas.controllable() else None
+        self._crew = Crew(self.threads) if self.threads > 1 and blas.controllable() else None
         self._prior = _prepare_prior(arrays["model_prior"], arrays["model"], self.config)
         self._cond = _prepare_cond(arrays["model"], self.config)
         self._trans = _prepare_trans(arrays["model_trans"], self.config)
@@ -297,7 +297,7 @@ class Model:
         every row's keys and values exist.
         """
         B, N, d = h.shape
-        n = 1 if self._pool is None else min(self.threads, max(B, N // 64))
+        n = 1 if self._crew is None else min(self.threads, max(B, N // 64))
         if n == 1:
             with blas.single_threaded():  # one thread means one core, BLAS included
                 self._layers(h, tt, cond, n_cond, slice(0, B), slice(0, N), None, None,
@@ -305,36 +305,30 @@ class Model:
             return
         wanted = _wanted_rows(N, keep_from)  # token rows the last layer must compute
         if B % n == 0 and n_cond in (0, B):  # equal shares of equal work: whole windows per thread
-            parts = [(slice(B * i // n, B * (i + 1) // n), slice(0, N), wanted) for i in range(n)]
-            barrier, kv = None, None
+            parts = [(i, slice(B * i // n, B * (i + 1) // n), slice(0, N), wanted) for i in range(n)]
+            meet, kv = None, None
         else:
-            parts = [(slice(0, B), slice(N * i // n, N * (i + 1) // n),
+            parts = [(i, slice(0, B), slice(N * i // n, N * (i + 1) // n),
                       wanted[len(wanted) * i // n: len(wanted) * (i + 1) // n]) for i in range(n)]
-            barrier = threading.Barrier(n)
+            meet = Rendezvous(n)
             L, H = len(self._prior["layers"]), self._prior["layers"][0]["attn"]["heads"]
             # per layer, so no thread overwrites keys in use; plus the last layer's normalized rows
             kv = (np.empty((L, 2, B, H, N, d // H), F32), np.empty((B, N, d), F32))
 
-        def work(bs: slice, rs: slice, share: np.ndarray) -> None:
+        def work(part: Tuple[int, slice, slice, np.ndarray]) -> None:
+            i, bs, rs, share = part
             try:
-                self._layers(h, tt, cond, n_cond, bs, rs, barrier, kv, wanted, share)
+                self._layers(h, tt, cond, n_cond, bs, rs, None if meet is None else (meet, i), kv, wanted, share)
             except BaseException:
-                if barrier is not None:
-                    barrier.abort()  # never leave the other threads waiting
+                if meet is not None:
+                    meet.abort()  # never leave the other threads waiting
                 raise
 
         with blas.single_threaded():
-            jobs = [self._pool.submit(work, *part) for part in parts[1:]]  # type: ignore[union-attr]
-            try:
-                work(*parts[0])
-            finally:
-                errors = [j.exception() for j in jobs]
-        for e in errors:
-            if e is not None and not isinstance(e, threading.BrokenBarrierError):
-                raise e
+            self._crew.run(work, parts)  # type: ignore[union-attr]
 
     def _layers(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int, bs: slice,
-                rs: slice, barrier: Optional[threading.Barrier], shared: Optional[Tuple[np.ndarray, np.ndarray]],
+                rs: slice, meet: Optional[Tuple[Rendezvous, int]], shared: Optional[Tuple[np.ndarray, np.ndarray]],
                 wanted: np.ndarray, share: Optional[np.ndarray]) -> None:
         """Rows `rs` of windows `bs` of h [B, N, d] through every layer, in place.
 
@@ -362,23 +356,22 @@ class Model:
             qkv = qkv.reshape(b, n, -1, H, e).transpose(2, 0, 3, 1, 4)  # [3 or 2, b, H, n, e] view
             kv_at = 1 if not partial else 0
             if shared is None:  # this thread has every row of its windows
-                k, v = np.ascontiguousarray(qkv[kv_at]), np.ascontiguousarray(qkv[kv_at + 1])
+                k, v = qkv[kv_at], qkv[kv_at + 1]
             else:
                 kv, ybuf = shared
                 kv[l, :, bs, :, rs] = qkv[kv_at:]
                 if partial:
                     ybuf[bs, rs] = y.reshape(b, n, d)
-                barrier.wait()  # type: ignore[union-attr]  # all rows' keys and values are in
+                meet[0].wait(meet[1])  # type: ignore[index]  # all rows' keys and values are in
                 k, v = kv[l, 0, bs], kv[l, 1, bs]
             if not partial:
-                q = np.ascontiguousarray(qkv[0])
-                self._row_block(own, q, k, v, layer, l, tt[bs], c_end, c_part)
+                self._row_block(own, qkv[0], k, v, layer, l, tt[bs], c_end, c_part)
                 continue
             rows = wanted if shared is None else share  # type: ignore[assignment]
             ys = (y.reshape(b, n, d) if shared is None else shared[1][bs])[:, rows]  # [b, r, d]
             q = ys.reshape(-1, d) @ attn["in_w"][:, :d]
             q += attn["in_b"][:d]
-            q = np.ascontiguousarray(q.reshape(b, len(rows), H, e).transpose(0, 2, 1, 3))
+            q = q.reshape(b, len(rows), H, e).transpose(0, 2, 1, 3)
             block = h[bs][:, rows] if shared is not None else own[:, rows]  # a copy: fancy index
             self._row_block(block, q, k, v, layer, l, tt[bs], c_end, c_part)
             if shared is not None:
@@ -392,7 +385,7 @@ class Model:
         and every row's keys and values: self-attention, timestep, insole control, FFN."""
         b, r, d = rows.shape
         attn = layer["attn"]
-        rows += (_heads_to_rows(_attend(q, k, v)) @ attn["out_w"]).reshape(b, r, d)
+        rows += (_attend(q, k, v) @ attn["out_w"]).reshape(b, r, d)
         rows += layer["step_bias"][tt][:, None, :]  # out_proj bias + linear_tmp(t_emb)
         if c_part is not None:
             rows[:c_end] += self._control(layer, l, rows[:c_end], c_part)
@@ -407,9 +400,8 @@ class Model:
         dk = d // bundle.CROSS_HEADS
         q = _standardize(h).reshape(b * n, d) @ layer["q_w"]
         q += layer["q_b"]
-        q = np.ascontiguousarray(q.reshape(b, n, bundle.CROSS_HEADS, dk).transpose(0, 2, 1, 3))  # [b, 8, n, dk]
-        o = _attend(q, cond.keys[l], cond.values[l])  # [b, 8, n, dk]
-        return (_heads_to_rows(o) @ layer["o_w"]).reshape(b, n, d)
+        q = q.reshape(b, n, bundle.CROSS_HEADS, dk).transpose(0, 2, 1, 3)  # [b, 8, n, dk] view
+        return (_attend(q, cond.keys[l], cond.values[l]) @ layer["o_w"]).reshape(b, n, d)
 
     # ---- the displacement predictor: once per window ------------------------------------
     def displacement(self, c_norm: np.ndarray) -> np.ndarray:

@@ -178,10 +178,11 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
                 vertical_th: bool = False, batch: Optional[int] = None) -> Motion:
     """Reconstruct a whole recorded sequence: insole_raw [F, 50] dataset units -> exactly F poses.
 
-    `batch` windows are denoised together (default: one per thread of the model; larger
-    batches stop fitting the caches and are slower per window, measured by `s2m bench`).
+    `batch` windows are denoised together (default: two per thread of the model: each thread's
+    matrix products then have 600 rows, which amortises BLAS's packing of the weights; 15 %
+    faster per window than one per thread on the 2-core board, while more stop fitting the caches).
     """
-    batch = max(1, batch or model.threads)
+    batch = max(1, batch or 2 * model.threads)
     raw = _check_insole(insole_raw)
     W = model.window
     plans = plan_windows(len(raw), W)

@@ -1,5 +1,10 @@
 """The PyTorch side of `s2m bench`: the reference networks run through the authors' sequential loop.
 
+Two variants, same numbers: "authors" embeds the insole window inside every denoising step, as
+the authors' forward pass does (their prior network calls the control network's embedding on
+every call); "hoisted" embeds it once per window, the one step-invariant part our reference
+can lift out without changing the authors' loop.
+
 Run as `python -m weights_tools.torch_baseline --json ...` in its own process, so the NumPy
 runtime's process never imports torch and its peak RSS is its own. Prints one JSON object.
 """
@@ -31,22 +36,27 @@ def measure(config: Dict[str, Any], steps_list: List[int], offline_steps: List[i
         "distances_mean": torch.zeros(21), "distances_std": torch.ones(21),
     }
     models.normalizer = ref.RefNormalizer(id=0, **stats)
-    out: Dict[str, Any] = {"torch": torch.__version__, "threads": torch.get_num_threads(), "live": {}, "offline": {}}
+    out: Dict[str, Any] = {"torch": torch.__version__, "threads": torch.get_num_threads()}
     c = rng.standard_normal((W, 50)).astype(np.float32)
     ref.sample_window(models, c, steps=2)  # warm-up
-    for steps in steps_list:
-        t0 = time.perf_counter()
-        ref.sample_window(models, c, steps=steps, seed=seed)
-        dt = time.perf_counter() - t0
-        out["live"][str(steps)] = {"s_per_window": dt, "ms_per_step": dt / steps * 1e3}
     frames = int(round(offline_s * 30))
     frames = W + ((frames - W) // (W // 2)) * (W // 2)  # the authors' loop emits F frames only on the hop grid
     raw = rng.standard_normal((frames, 50)).astype(np.float32)
-    for steps in offline_steps:
-        t0 = time.perf_counter()
-        ref.reconstruct_sequence(models, raw, steps=steps, seed=seed)
-        dt = time.perf_counter() - t0
-        out["offline"][str(steps)] = {"frames": frames, "seconds": dt, "motion_s_per_s": frames / 30.0 / dt}
+    # "authors": the insole embedding inside every step, as the authors' forward pass computes it;
+    # "hoisted": embedded once per window (the step-invariant part lifted out, same numbers).
+    for mode, per_step in (("authors", True), ("hoisted", False)):
+        live, offline = {}, {}
+        for steps in steps_list:
+            t0 = time.perf_counter()
+            ref.sample_window(models, c, steps=steps, seed=seed, condition_per_step=per_step)
+            dt = time.perf_counter() - t0
+            live[str(steps)] = {"s_per_window": dt, "ms_per_step": dt / steps * 1e3}
+        for steps in offline_steps:
+            t0 = time.perf_counter()
+            ref.reconstruct_sequence(models, raw, steps=steps, seed=seed, condition_per_step=per_step)
+            dt = time.perf_counter() - t0
+            offline[str(steps)] = {"frames": frames, "seconds": dt, "motion_s_per_s": frames / 30.0 / dt}
+        out[mode] = {"live": live, "offline": offline}
     return out
 
 

@@ -699,16 +699,20 @@ def _guided_x0(models: RefModels, x: torch.Tensor, t: int, controls: List[Callab
 @torch.no_grad()
 def _denoise_window(models: RefModels, c_window: torch.Tensor, scheduler: Union[DDPMScheduler, DDIMScheduler],
                     noise: NoiseStream, window_index: int, w: float,
-                    prev: Optional[Dict[int, torch.Tensor]]) -> torch.Tensor:
+                    prev: Optional[Dict[int, torch.Tensor]], condition_per_step: bool = False) -> torch.Tensor:
     """One window [1, W, 50] -> x0 sample [1, W, 63].
 
     prev maps t -> the previous window's second half at that noise level: it is written into
     this window's first half before each step (inpainting), then replaced by this window's.
+    condition_per_step: embed the insole window inside every step, as the authors' forward pass
+    does (same numbers, their cost); otherwise once per window.
     """
     half = models.dims.window // 2
     controls = models.control.controls(models.control(c_window))
     x = noise.draw(window_index, 0)
     for k, t in enumerate(scheduler.timesteps, start=1):
+        if condition_per_step and k > 1:
+            controls = models.control.controls(models.control(c_window))
         if prev is not None and t in prev:
             x[:, :half] = prev[t]
         if prev is not None:
@@ -724,7 +728,8 @@ def _window_batch(c_norm: ArrayLike) -> torch.Tensor:
 
 
 def sample_window(models: RefModels, c_norm: ArrayLike, *, steps: Optional[int] = None, sampler: str = "ddpm",
-                  w: float = 1.0, noise: NoiseLike = None, seed: int = 0) -> np.ndarray:
+                  w: float = 1.0, noise: NoiseLike = None, seed: int = 0,
+                  condition_per_step: bool = False) -> np.ndarray:
     """ONE window (no inpainting): normalized insole [W, 50] or [1, W, 50] -> x0 sample [W, 63].
 
     Uses draws k = 0..S of window 0 (x_T, then one per step). For speed baselines and for
@@ -736,7 +741,7 @@ def sample_window(models: RefModels, c_norm: ArrayLike, *, steps: Optional[int] 
                            f"expected [1, {models.dims.window}, {INSOLE_DIM}]")
     scheduler = make_scheduler(models.dims.diffusion_T, steps, sampler)
     stream = NoiseStream(noise, seed, models.dims.window)
-    return _denoise_window(models, c, scheduler, stream, 0, w, prev=None)[0].numpy()
+    return _denoise_window(models, c, scheduler, stream, 0, w, None, condition_per_step)[0].numpy()
 
 
 def window_starts(frames: int, window: int) -> List[int]:
@@ -772,7 +777,7 @@ def global_joints_from_poses(poses: torch.Tensor) -> torch.Tensor:
 @torch.no_grad()
 def reconstruct_sequence(models: RefModels, insole_raw: ArrayLike, *, steps: Optional[int] = None,
                          sampler: str = "ddpm", w: float = 1.0, noise: NoiseLike = None, seed: int = 0,
-                         vertical_th: bool = False) -> RefSequence:
+                         vertical_th: bool = False, condition_per_step: bool = False) -> RefSequence:
     """The authors' test loop (REFERENCE §5), quirks included, on raw insole data [F, 50].
 
     noise: None (torch.Generator seeded with `seed`), recorded draws [N, W, 63] consumed in order,
@@ -799,7 +804,7 @@ def reconstruct_sequence(models: RefModels, insole_raw: ArrayLike, *, steps: Opt
     starts = window_starts(raw.shape[0], window)
     for index, start in enumerate(starts):
         c_window = c_norm[start:start + window].unsqueeze(0)  # [1, W, 50]
-        poses = _denoise_window(models, c_window, scheduler, stream, index, w, prev)[0]  # [W, 63]
+        poses = _denoise_window(models, c_window, scheduler, stream, index, w, prev, condition_per_step)[0]  # [W, 63]
         disp = models.trans(c_window)[0]  # [W, 3]
         pred = torch.cat([disp, poses], dim=-1)  # [W, 66]
         pieces.append(pred if index == 0 else pred[half:])

@@ -1,0 +1,48 @@
+"""`s2m bench` end to end, small: every figure the issue asks for is printed and written."""
+import json
+import subprocess
+import sys
+
+from conftest import require_torch
+
+from s2m_embedded.cmd_bench import random_bundle
+
+SMALL = {"input_dim": 50, "input_T": 20, "output_dim": 66, "hidden_dim": 32, "num_layers": 1,
+         "transformer_n_heads": 2, "transformer_d_ff": 64, "diffusion_T": 10, "prediction_mode": "x0",
+         "p_uncond": 0.2, "model_type": "transformer", "normalizer": "default"}
+
+
+def _bench(tmp_path, *extra):
+    model = random_bundle(tmp_path / "small.s2m.npz", SMALL)
+    out = tmp_path / "bench.json"
+    proc = subprocess.run([sys.executable, "-m", "s2m_embedded.cli", "bench", "--model", str(model),
+                           "--steps", "10,2", "--offline-seconds", "3", "--offline-steps", "2",
+                           "--torch-offline-steps", "2", "--json", str(out), *extra],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout, json.loads(out.read_text())
+
+
+def test_bench_prints_live_offline_and_memory(tmp_path):
+    text, res = _bench(tmp_path, "--no-torch")
+    for steps in ("10", "2"):
+        live = res["live"][steps]
+        assert 0 < live["ms_per_step"] <= live["median_ms_per_step"]
+        assert abs(live["rtf"] - live["s_per_window"] / (10 / 30)) < 1e-9  # hop = W/2 frames at 30 Hz
+    off = res["offline"]["2"]
+    assert off["frames"] == 90 and off["motion_s_per_s"] > 0  # 3 s at 30 Hz, on the hop grid (20 + 7 * 10)
+    assert res["peak_rss_mb"] > 10
+    assert "real-time factor" in text and "peak RSS" in text and "torch" not in res
+
+
+def test_bench_runs_the_torch_reference_side_by_side(tmp_path):
+    require_torch()
+    text, res = _bench(tmp_path)
+    for mode in ("authors", "hoisted"):
+        tb = res["torch"][mode]
+        assert set(tb["live"]) == {"10", "2"} and set(tb["offline"]) == {"2"}
+        r = res["ratios"][mode]
+        assert abs(r["live"]["10"] - tb["live"]["10"]["ms_per_step"] / res["live"]["10"]["ms_per_step"]) < 1e-9
+        assert abs(r["offline"]["2"] - res["offline"]["2"]["motion_s_per_s"]
+                   / tb["offline"]["2"]["motion_s_per_s"]) < 1e-9
+    assert "as the authors' forward" in text and "x faster" in text
