@@ -83,6 +83,32 @@ def _gelu(x: np.ndarray) -> np.ndarray:
     return gelu_(x, s[0], s[1], s[2])
 
 
+def _ones_column_scratch(shape: Tuple[int, ...], tag: str) -> np.ndarray:
+    """A per-thread buffer [..., n + 1] whose last column is 1: a matrix product of it with a
+    weight matrix that carries the bias as its last row adds the bias for free (no extra pass)."""
+    bufs = _workspace.__dict__.setdefault("bufs", {})
+    buf = bufs.get((tag, shape))
+    if buf is None:
+        buf = bufs[(tag, shape)] = np.empty(shape, F32)
+        buf[..., -1] = 1.0
+    return buf
+
+
+def _with_bias_row(w_t: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[in, out] weights and [out] bias -> [in + 1, out], for inputs with a ones column."""
+    return np.ascontiguousarray(np.vstack([w_t, b[None]]), F32)
+
+
+def _standardize_1(x: np.ndarray) -> np.ndarray:
+    """LayerNorm without affine, plus a ones column for the next linear's bias.  [..., d] -> [..., d + 1]
+
+    The result lives in a per-thread buffer: every caller consumes it at once (a matmul).
+    """
+    out = _ones_column_scratch(x.shape[:-1] + (x.shape[-1] + 1,), "norm1")
+    standardize_(x, out[..., :-1])
+    return out
+
+
 def _standardize(x: np.ndarray) -> np.ndarray:
     """LayerNorm without affine (folded into the next linear).  [..., d] -> [..., d]
 
@@ -126,7 +152,8 @@ def _prepare_mha(p: Dict[str, np.ndarray], prefix: str, norm: Optional[str], hea
     in_w[:, :d] *= scale
     in_b[:d] *= scale
     out_w, out_b = _lin(p, f"{prefix}.out_proj")
-    return {"heads": heads, "in_w": in_w, "in_b": in_b, "out_w": out_w, "out_b": out_b}
+    return {"heads": heads, "in_w": in_w, "in_b": in_b, "in_wb": _with_bias_row(in_w, in_b),
+            "out_w": out_w, "out_b": out_b}
 
 
 def _prepare_prior(p: Dict[str, np.ndarray], cond: Dict[str, np.ndarray], cfg: Dict[str, Any]) -> Dict[str, Any]:
@@ -159,8 +186,8 @@ def _prepare_prior(p: Dict[str, np.ndarray], cond: Dict[str, np.ndarray], cfg: D
         q_w *= F32(1.0 / np.sqrt(dk))
         q_b *= F32(1.0 / np.sqrt(dk))
         layers.append({
-            "attn": attn, "step_bias": step_bias, "w1": w1, "b1": b1, "w2": w2l, "b2": b2l,
-            "q_w": q_w, "q_b": q_b, "o_w": np.ascontiguousarray(cond[f"{ca}.output_proj.weight"].T),
+            "attn": attn, "step_bias": step_bias, "w1b": _with_bias_row(w1, b1), "w2": w2l, "b2": b2l,
+            "q_wb": _with_bias_row(q_w, q_b), "o_w": np.ascontiguousarray(cond[f"{ca}.output_proj.weight"].T),
         })
     out = [(lo, hi, *_lin(p, f"out_proj_{name}")) for lo, hi, name in POSE_PARTS]
     return {"embed": embed, "layers": layers, "out": out, "W": W, "T": T, "d": d}
@@ -313,7 +340,7 @@ class Model:
             meet = Rendezvous(n)
             L, H = len(self._prior["layers"]), self._prior["layers"][0]["attn"]["heads"]
             # per layer, so no thread overwrites keys in use; plus the last layer's normalized rows
-            kv = (np.empty((L, 2, B, H, N, d // H), F32), np.empty((B, N, d), F32))
+            kv = (np.empty((L, 2, B, H, N, d // H), F32), np.empty((B, N, d + 1), F32))
 
         def work(part: Tuple[int, slice, slice, np.ndarray]) -> None:
             i, bs, rs, share = part
@@ -346,13 +373,11 @@ class Model:
             H = attn["heads"]
             e = d // H
             partial = l == len(layers) - 1 and len(wanted) < h.shape[1]
-            y = _standardize(own).reshape(b * n, d)
+            y = _standardize_1(own).reshape(b * n, d + 1)
             if not partial:
-                qkv = y @ attn["in_w"]  # [b n, 3d]
-                qkv += attn["in_b"]
+                qkv = y @ attn["in_wb"]  # [b n, d + 1] -> [b n, 3d], bias included
             else:  # keys and values of every row, queries later for the wanted rows only
-                qkv = y @ attn["in_w"][:, d:]  # [b n, 2d]
-                qkv += attn["in_b"][d:]
+                qkv = y @ attn["in_wb"][:, d:]  # [b n, 2d]
             qkv = qkv.reshape(b, n, -1, H, e).transpose(2, 0, 3, 1, 4)  # [3 or 2, b, H, n, e] view
             kv_at = 1 if not partial else 0
             if shared is None:  # this thread has every row of its windows
@@ -361,16 +386,15 @@ class Model:
                 kv, ybuf = shared
                 kv[l, :, bs, :, rs] = qkv[kv_at:]
                 if partial:
-                    ybuf[bs, rs] = y.reshape(b, n, d)
+                    ybuf[bs, rs] = y.reshape(b, n, d + 1)
                 meet[0].wait(meet[1])  # type: ignore[index]  # all rows' keys and values are in
                 k, v = kv[l, 0, bs], kv[l, 1, bs]
             if not partial:
                 self._row_block(own, qkv[0], k, v, layer, l, tt[bs], c_end, c_part)
                 continue
             rows = wanted if shared is None else share  # type: ignore[assignment]
-            ys = (y.reshape(b, n, d) if shared is None else shared[1][bs])[:, rows]  # [b, r, d]
-            q = ys.reshape(-1, d) @ attn["in_w"][:, :d]
-            q += attn["in_b"][:d]
+            ys = (y.reshape(b, n, d + 1) if shared is None else shared[1][bs])[:, rows]  # [b, r, d + 1]
+            q = ys.reshape(-1, d + 1) @ attn["in_wb"][:, :d]
             q = q.reshape(b, len(rows), H, e).transpose(0, 2, 1, 3)
             block = h[bs][:, rows] if shared is not None else own[:, rows]  # a copy: fancy index
             self._row_block(block, q, k, v, layer, l, tt[bs], c_end, c_part)
@@ -389,8 +413,7 @@ class Model:
         rows += layer["step_bias"][tt][:, None, :]  # out_proj bias + linear_tmp(t_emb)
         if c_part is not None:
             rows[:c_end] += self._control(layer, l, rows[:c_end], c_part)
-        u = _standardize(rows).reshape(b * r, d) @ layer["w1"]  # [b r, d] -> [b r, d_ff]
-        u += layer["b1"]
+        u = _standardize_1(rows).reshape(b * r, d + 1) @ layer["w1b"]  # [b r, d + 1] -> [b r, d_ff]
         rows += (_gelu(u) @ layer["w2"]).reshape(b, r, d)
         rows += layer["b2"]
 
@@ -398,8 +421,7 @@ class Model:
         """Cross-attention to the insole embeddings; head i sees component i only.  [b, n, d] -> [b, n, d]"""
         b, n, d = h.shape
         dk = d // bundle.CROSS_HEADS
-        q = _standardize(h).reshape(b * n, d) @ layer["q_w"]
-        q += layer["q_b"]
+        q = _standardize_1(h).reshape(b * n, d + 1) @ layer["q_wb"]
         q = q.reshape(b, n, bundle.CROSS_HEADS, dk).transpose(0, 2, 1, 3)  # [b, 8, n, dk] view
         return (_attend(q, cond.keys[l], cond.values[l]) @ layer["o_w"]).reshape(b, n, d)
 
