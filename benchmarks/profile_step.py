@@ -13,7 +13,7 @@ import numpy as np
 
 from s2m_embedded import blas
 from s2m_embedded.cmd_bench import AUTHORS_CONFIG, random_bundle
-from s2m_embedded.model import _attend, _gelu, _heads_to_rows, _standardize, load_model
+from s2m_embedded.model import _attend, _gelu, _standardize_1, load_model
 
 
 def best_ms(f, n: int = 100) -> float:
@@ -39,22 +39,22 @@ def main() -> None:
     c = rng.standard_normal((1, 100, 50)).astype(np.float32)
     cond = m.condition(c)
     h = rng.standard_normal((1, N, d)).astype(np.float32)
-    y = _standardize(h).reshape(N, d).copy()
-    qkv = y @ A["in_w"]
-    q, k, v = np.ascontiguousarray(qkv.reshape(1, N, 3, H, e).transpose(2, 0, 3, 1, 4)) * np.float32(0.3)
+    y = _standardize_1(h).reshape(N, d + 1).copy()  # with the ones column that carries the biases
+    qkv = y @ A["in_wb"]
+    q, k, v = (qkv * np.float32(0.3)).reshape(1, N, 3, H, e).transpose(2, 0, 3, 1, 4)  # strided views, as in the model
     o = _attend(q, k, v)
-    u = y @ L["w1"]
-    qc = np.ascontiguousarray((y @ L["q_w"]).reshape(1, N, 8, d // 8).transpose(0, 2, 1, 3))
+    u = y @ L["w1b"]
+    qc = (y @ L["q_wb"]).reshape(1, N, 8, d // 8).transpose(0, 2, 1, 3)
     with blas.single_threaded():
         stages = {
-            "LayerNorm (x3)": 3 * best_ms(lambda: _standardize(h)),
-            "self-attn in_proj [300x256]@[256x768]": best_ms(lambda: y @ A["in_w"]),
+            "LayerNorm (x3)": 3 * best_ms(lambda: _standardize_1(h)),
+            "self-attn in_proj [300x257]@[257x768]": best_ms(lambda: y @ A["in_wb"]),
             "self-attn softmax(QK^T)V, 4 heads": best_ms(lambda: _attend(q, k, v)),
-            "self-attn out_proj": best_ms(lambda: _heads_to_rows(o) @ A["out_w"]),
-            "cross-attn Q proj": best_ms(lambda: y @ L["q_w"]),
+            "self-attn out_proj": best_ms(lambda: o @ A["out_w"]),
+            "cross-attn Q proj": best_ms(lambda: y @ L["q_wb"]),
             "cross-attn softmax(QK^T)V, 8 heads": best_ms(lambda: _attend(qc, cond.keys[0], cond.values[0])),
-            "cross-attn out proj": best_ms(lambda: y @ L["o_w"]),
-            "FFN linear1 [300x256]@[256x512]": best_ms(lambda: y @ L["w1"]),
+            "cross-attn out proj": best_ms(lambda: o @ L["o_w"]),
+            "FFN linear1 [300x257]@[257x512]": best_ms(lambda: y @ L["w1b"]),
             "FFN exact GELU [300x512]": best_ms(lambda: _gelu(u.copy())),
             "FFN linear2": best_ms(lambda: u @ L["w2"]),
         }

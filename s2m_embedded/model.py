@@ -243,6 +243,12 @@ class Model:
         self._trans = _prepare_trans(arrays["model_trans"], self.config)
 
     @property
+    def crew(self) -> Optional[Crew]:
+        """This model's worker threads (None with one thread): callers that parallelise whole
+        calls themselves run them here, with `denoise(..., threads=1)` inside."""
+        return self._crew
+
+    @property
     def window(self) -> int:
         return int(self.config["input_T"])
 
@@ -275,7 +281,7 @@ class Model:
 
     # ---- the denoiser: once per diffusion step ------------------------------------------
     def denoise(self, x_t: np.ndarray, t: int | np.ndarray, cond: Optional[Condition],
-                uncond_rows: int = 0, keep_from: int = 0) -> np.ndarray:
+                uncond_rows: int = 0, keep_from: int = 0, threads: Optional[int] = None) -> np.ndarray:
         """Predicted x0 [B, W, 63] from x_t [B, W, 63] at integer step(s) t in 1..T.
 
         cond=None runs the unconditioned network (no cross-attention at all). With
@@ -284,6 +290,7 @@ class Model:
         `keep_from` = f > 0: only frames f.. of the prediction are wanted (the sampler overwrites
         the inpainted ones before they are used); every frame still feeds the attention, but
         the last layer and the output heads skip the other frames' rows, which come back 0.
+        `threads` = 1 runs the whole call in the calling thread (the caller parallelises).
         """
         x = np.asarray(x_t, F32)
         P = self._prior
@@ -304,7 +311,7 @@ class Model:
             np.matmul(x[:, :, lo:hi], w_t, out=h[:, i])  # [B, W, k] -> [B, W, d]
             h[:, i] += bias_pe
         h = h.reshape(B, 3 * W, d)
-        self._run_parts(h, tt, cond, n_cond, keep_from)
+        self._run_parts(h, tt, cond, n_cond, keep_from, threads)
         h = h.reshape(B, 3, W, d)
         out = np.zeros((B, W, 63), F32)
         f = keep_from
@@ -314,7 +321,7 @@ class Model:
         return out
 
     def _run_parts(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int,
-                   keep_from: int = 0) -> None:
+                   keep_from: int = 0, threads: Optional[int] = None) -> None:
         """The transformer layers on h [B, N, d] in place, split over this model's threads.
 
         When the windows divide evenly into equal work, each thread takes whole windows (no
@@ -324,7 +331,7 @@ class Model:
         every row's keys and values exist.
         """
         B, N, d = h.shape
-        n = 1 if self._crew is None else min(self.threads, max(B, N // 64))
+        n = 1 if self._crew is None else min(threads or self.threads, self.threads, max(B, N // 64))
         if n == 1:
             with blas.single_threaded():  # one thread means one core, BLAS included
                 self._layers(h, tt, cond, n_cond, slice(0, B), slice(0, N), None, None,

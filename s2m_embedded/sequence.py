@@ -18,11 +18,14 @@ runs the same windows one at a time as frames arrive.
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from . import blas
+from .crew import Broken
 from .errors import S2MError
 from .model import Condition, Model
 from .noise import NoiseSource, RecordedNoise, SeededNoise
@@ -93,6 +96,45 @@ def plan_windows(F: int, W: int) -> List[WindowPlan]:
     return plans
 
 
+class Trajectory:
+    """A window's x at every level of its chain, after inpainting: [S, W, 63], filled step by
+    step. The next window inpaints from it; `get(k)` waits until level k is in, so the next
+    window's chain can run in another thread one step behind this one."""
+
+    def __init__(self, steps: int, W: int) -> None:
+        self.x = np.empty((steps, W, 63), F32)
+        self._filled = 0
+        self._failed = False
+        self._cv = threading.Condition()
+
+    def put(self, k: int, x: np.ndarray) -> None:
+        self.x[k] = x
+        with self._cv:
+            self._filled = k + 1
+            self._cv.notify_all()
+
+    def get(self, k: int) -> np.ndarray:
+        if self._filled <= k:
+            with self._cv:
+                while self._filled <= k and not self._failed:
+                    self._cv.wait()
+            if self._failed:
+                raise Broken("the previous window's chain failed")  # its own error is the one reported
+        return self.x[k]
+
+    def fail(self) -> None:
+        with self._cv:
+            self._failed = True
+            self._cv.notify_all()
+
+    @classmethod
+    def complete(cls, x: np.ndarray) -> Trajectory:
+        tr = cls(len(x), x.shape[1])
+        tr.x[:] = x
+        tr._filled = len(x)
+        return tr
+
+
 class _Sampler:
     """Runs the diffusion chain of a batch of consecutive windows, inpainting as it goes."""
 
@@ -102,29 +144,29 @@ class _Sampler:
         self.sched = make_scheduler(sampler, model.diffusion_steps, steps)
         self.steps = len(self.sched.timesteps)
 
-    def run(self, plans: Sequence[WindowPlan], c_norm: np.ndarray,
-            carry: Optional[np.ndarray]) -> Tuple[np.ndarray, np.ndarray]:
-        """x0 [B, W, 63] of the windows, and the last window's trajectory [S, W, 63] (its x at
-        every level, after inpainting) that the next window inpaints from."""
+    def run(self, plans: Sequence[WindowPlan], c_norm: np.ndarray, carry: Optional[Trajectory],
+            traj: Optional[Trajectory] = None, threads: Optional[int] = None) -> Tuple[np.ndarray, Trajectory]:
+        """x0 [B, W, 63] of the windows, and the last window's trajectory (its x at every level,
+        after inpainting), which the next window inpaints from; `carry` is the previous one's."""
         W = self.model.window
         cond = self.model.condition(c_norm)
         guided = self.w < 1.0
         x = np.stack([self.noise(p.index, 0) for p in plans]).astype(F32)
-        traj = np.empty((self.steps, W, 63), F32)
+        traj = traj if traj is not None else Trajectory(self.steps, W)
         regular = [b for b, p in enumerate(plans) if b > 0 and p.overlap == W // 2]
         # inpainted frames' predictions are overwritten before use: the network skips them
         keep_from = min(p.overlap for p in plans)
         for k, t in enumerate(self.sched.timesteps):
             self._inpaint(x, plans, regular, carry, k)
-            traj[k] = x[-1]
-            x0 = self._predict(x, int(t), cond, guided, keep_from)
+            traj.put(k, x[-1])
+            x0 = self._predict(x, int(t), cond, guided, keep_from, threads)
             z = np.stack([self.noise(p.index, k + 1) for p in plans])
             x = self.sched.step(x0, int(t), x, z)
         return x, traj
 
     @staticmethod
     def _inpaint(x: np.ndarray, plans: Sequence[WindowPlan], regular: List[int],
-                 carry: Optional[np.ndarray], k: int) -> None:
+                 carry: Optional[Trajectory], k: int) -> None:
         W = x.shape[1]
         half = W // 2
         if regular:  # reads only second halves, which are never written: safe in one go
@@ -132,14 +174,16 @@ class _Sampler:
             x[idx, :half] = x[idx - 1, half:]
         for b, p in enumerate(plans):  # the first window of the chunk and the clip-end window
             if p.overlap and b not in regular:
-                src = x[b - 1] if b > 0 else carry[k]  # type: ignore[index]
+                src = x[b - 1] if b > 0 else carry.get(k)  # type: ignore[union-attr]
                 x[b, : p.overlap] = src[W - p.overlap:]
 
-    def _predict(self, x: np.ndarray, t: int, cond: Condition, guided: bool, keep_from: int) -> np.ndarray:
+    def _predict(self, x: np.ndarray, t: int, cond: Condition, guided: bool, keep_from: int,
+                 threads: Optional[int]) -> np.ndarray:
         if not guided:
-            return self.model.denoise(x, t, cond, keep_from=keep_from)
+            return self.model.denoise(x, t, cond, keep_from=keep_from, threads=threads)
         B = x.shape[0]
-        both = self.model.denoise(np.concatenate([x, x]), t, cond, uncond_rows=B, keep_from=keep_from)
+        both = self.model.denoise(np.concatenate([x, x]), t, cond, uncond_rows=B, keep_from=keep_from,
+                                  threads=threads)
         cond_pred, uncond = both[:B], both[B:]
         return uncond + F32(self.w) * (cond_pred - uncond)
 
@@ -178,23 +222,45 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
                 vertical_th: bool = False, batch: Optional[int] = None) -> Motion:
     """Reconstruct a whole recorded sequence: insole_raw [F, 50] dataset units -> exactly F poses.
 
-    `batch` windows are denoised together (default: two per thread of the model: each thread's
-    matrix products then have 600 rows, which amortises BLAS's packing of the weights; 15 %
-    faster per window than one per thread on the 2-core board, while more stop fitting the caches).
+    Windows run in chunks of `batch` (default 2) denoised together, one batched network call per
+    step. With several threads, each thread runs whole chunks (two windows give its matrix
+    products 600 rows, which amortises BLAS's packing of the weights; more stop fitting the
+    caches), one step behind the chunk before.
     """
-    batch = max(1, batch or 2 * model.threads)
+    batch = max(1, batch or 2)
     raw = _check_insole(insole_raw)
     W = model.window
     plans = plan_windows(len(raw), W)
     c_norm = model.normalizer.normalize_insole(raw)
     windows = np.stack([c_norm[p.start: p.start + W] for p in plans])  # [n_windows, W, 50]
     core = _Sampler(model, steps, sampler, w, _make_noise(model, seed, noise))
-    x0s, carry = [], None
-    for i in range(0, len(plans), max(1, batch)):
-        x0, carry = core.run(plans[i: i + batch], windows[i: i + batch], carry)
-        x0s.append(x0)
+    chunks = [(plans[i: i + batch], windows[i: i + batch]) for i in range(0, len(plans), batch)]
+    x0s: List[np.ndarray] = [np.empty(0)] * len(chunks)
+    crew = model.crew
+    if crew is None or len(chunks) == 1:  # one core (or one chunk): the model splits each call
+        carry = None
+        for j, (ps, cs) in enumerate(chunks):
+            x0s[j], carry = core.run(ps, cs, carry)
+    else:
+        # Chunk j's chain needs chunk j-1's last window at each level, not its end: each thread
+        # runs every n-th chunk, one step behind the chunk before it, and no step waits for
+        # the other threads (a late thread only delays the chunk after its own).
+        trajs = [Trajectory(core.steps, W) for _ in chunks]
+
+        def chains(member: int) -> None:
+            try:
+                for j in range(member, len(chunks), crew.n):
+                    ps, cs = chunks[j]
+                    x0s[j], _ = core.run(ps, cs, trajs[j - 1] if j else None, trajs[j], threads=1)
+            except BaseException:
+                for tr in trajs:
+                    tr.fail()  # nobody waits for a chain that will not come
+                raise
+
+        with blas.single_threaded():
+            crew.run(chains, list(range(min(crew.n, len(chunks)))))
     x0_all = np.concatenate(x0s)
-    disp_all = np.concatenate([model.displacement(windows[i: i + batch]) for i in range(0, len(plans), batch)])
+    disp_all = np.concatenate([model.displacement(cs) for _, cs in chunks])
     disp = np.concatenate([disp_all[p.index, p.emit_from:] for p in plans])
     pose = np.concatenate([x0_all[p.index, p.emit_from:] for p in plans])
     motion = _to_motion(model, disp, pose, np.zeros(3, F32), 0, vertical_th)
@@ -219,7 +285,7 @@ class Reconstructor:
         self._received = 0
         self._emitted = 0
         self._windows = 0
-        self._carry: Optional[np.ndarray] = None
+        self._carry: Optional[Trajectory] = None
         self._root = np.zeros(3, F32)
         self._closed = False
 

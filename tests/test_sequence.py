@@ -169,3 +169,31 @@ def test_vertical_threshold(small) -> None:
     small_dy = np.abs(b.poses_normalized[:, 1]) < 5
     assert small_dy.any()
     assert np.all(a.poses_normalized[small_dy, 1] == 0)
+
+
+def test_chunk_pipeline_across_threads_equals_one_thread(small) -> None:
+    """Offline chunks run in several threads, each one step behind the chunk before it: the
+    poses are those of the one-thread run, for any chunk size and thread count."""
+    one = load_model(small.path, threads=1)
+    raw = _raw(small, 113, seed=4)  # 10 windows, the last one shifted to the clip end
+    ref = reconstruct(one, raw, seed=3)
+    for threads, batch in ((2, 2), (3, 1), (2, 3)):
+        many = load_model(small.path, threads=threads)
+        assert many.crew is not None and many.crew.n == threads
+        got = reconstruct(many, raw, seed=3, batch=batch)
+        assert np.abs(got.poses_normalized - ref.poses_normalized).max() < 1e-5, (threads, batch)
+        assert np.abs(got.global_joints - ref.global_joints).max() < 1e-5
+
+
+def test_a_failing_chain_raises_and_does_not_hang(small) -> None:
+    many = load_model(small.path, threads=2)
+    seeded = SeededNoise(0, (small.window, 63))
+
+    def noise(window: int, k: int) -> np.ndarray:
+        if window == 3 and k == 5:
+            raise S2MError("noise source ran dry at window 3")
+        return seeded(window, k)
+
+    with pytest.raises(S2MError, match="ran dry at window 3"):
+        reconstruct(many, _raw(small, 113), noise=noise, batch=1)
+    assert reconstruct(many, _raw(small, 113), batch=1).global_joints.shape == (113, 22, 3)  # still usable
