@@ -245,16 +245,30 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
         # Chunk j's chain needs chunk j-1's last window at each level, not its end: each thread
         # runs every n-th chunk, one step behind the chunk before it, and no step waits for
         # the other threads (a late thread only delays the chunk after its own).
-        trajs = [Trajectory(core.steps, W) for _ in chunks]
+        trajs: Dict[int, Trajectory] = {}  # only the chunks in flight: 5 MB each at the authors' size
+        lock = threading.Lock()
+        failed = []
+
+        def traj(j: int) -> Trajectory:
+            with lock:
+                if j not in trajs:
+                    trajs[j] = Trajectory(core.steps, W)
+                    if failed:
+                        trajs[j].fail()
+                return trajs[j]
 
         def chains(member: int) -> None:
             try:
                 for j in range(member, len(chunks), crew.n):
                     ps, cs = chunks[j]
-                    x0s[j], _ = core.run(ps, cs, trajs[j - 1] if j else None, trajs[j], threads=1)
+                    x0s[j], _ = core.run(ps, cs, traj(j - 1) if j else None, traj(j), threads=1)
+                    with lock:
+                        trajs.pop(j - 1, None)  # chunk j was its only reader
             except BaseException:
-                for tr in trajs:
-                    tr.fail()  # nobody waits for a chain that will not come
+                with lock:
+                    failed.append(True)
+                    for tr in trajs.values():
+                        tr.fail()  # nobody waits for a chain that will not come
                 raise
 
         with blas.single_threaded():
