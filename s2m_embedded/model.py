@@ -13,6 +13,7 @@ heads, 8 cross-attention heads (one per insole component), dk = d / 8.
 from __future__ import annotations
 
 import threading
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Optional, Tuple
@@ -68,12 +69,18 @@ def _fold_norm(p: Dict[str, np.ndarray], norm: str, w_t: np.ndarray, b: np.ndarr
 _workspace = threading.local()
 
 
-def _scratch(shape: Tuple[int, ...], tag: str) -> np.ndarray:
-    """A per-thread float32 buffer reused across steps: fresh large arrays cost page faults."""
+def _scratch(shape: Tuple[int, ...], tag: str, ones_column: bool = False) -> np.ndarray:
+    """A per-thread float32 buffer reused across steps: fresh large arrays cost page faults.
+
+    ones_column: its last column is 1 (set once, never written by the callers): a matrix
+    product of it with weights that carry the bias as their last row adds the bias for free.
+    """
     bufs = _workspace.__dict__.setdefault("bufs", {})
     buf = bufs.get((tag, shape))
     if buf is None:
         buf = bufs[(tag, shape)] = np.empty(shape, F32)
+        if ones_column:
+            buf[..., -1] = 1.0
     return buf
 
 
@@ -83,28 +90,17 @@ def _gelu(x: np.ndarray) -> np.ndarray:
     return gelu_(x, s[0], s[1], s[2])
 
 
-def _ones_column_scratch(shape: Tuple[int, ...], tag: str) -> np.ndarray:
-    """A per-thread buffer [..., n + 1] whose last column is 1: a matrix product of it with a
-    weight matrix that carries the bias as its last row adds the bias for free (no extra pass)."""
-    bufs = _workspace.__dict__.setdefault("bufs", {})
-    buf = bufs.get((tag, shape))
-    if buf is None:
-        buf = bufs[(tag, shape)] = np.empty(shape, F32)
-        buf[..., -1] = 1.0
-    return buf
-
-
 def _with_bias_row(w_t: np.ndarray, b: np.ndarray) -> np.ndarray:
     """[in, out] weights and [out] bias -> [in + 1, out], for inputs with a ones column."""
     return np.ascontiguousarray(np.vstack([w_t, b[None]]), F32)
 
 
-def _standardize_1(x: np.ndarray) -> np.ndarray:
+def _standardize_with_ones(x: np.ndarray) -> np.ndarray:
     """LayerNorm without affine, plus a ones column for the next linear's bias.  [..., d] -> [..., d + 1]
 
     The result lives in a per-thread buffer: every caller consumes it at once (a matmul).
     """
-    out = _ones_column_scratch(x.shape[:-1] + (x.shape[-1] + 1,), "norm1")
+    out = _scratch(x.shape[:-1] + (x.shape[-1] + 1,), "norm+1", ones_column=True)
     standardize_(x, out[..., :-1])
     return out
 
@@ -238,6 +234,8 @@ class Model:
         keep_freed_memory()  # the step's temporaries are reused, not page-faulted in again
         # our own threads split each step; BLAS runs single-threaded inside them (see blas.py)
         self._crew = Crew(self.threads) if self.threads > 1 and blas.controllable() else None
+        if self._crew is not None:  # its threads end with the model
+            weakref.finalize(self, self._crew.close)
         self._prior = _prepare_prior(arrays["model_prior"], arrays["model"], self.config)
         self._cond = _prepare_cond(arrays["model"], self.config)
         self._trans = _prepare_trans(arrays["model_trans"], self.config)
@@ -380,7 +378,7 @@ class Model:
             H = attn["heads"]
             e = d // H
             partial = l == len(layers) - 1 and len(wanted) < h.shape[1]
-            y = _standardize_1(own).reshape(b * n, d + 1)
+            y = _standardize_with_ones(own).reshape(b * n, d + 1)
             if not partial:
                 qkv = y @ attn["in_wb"]  # [b n, d + 1] -> [b n, 3d], bias included
             else:  # keys and values of every row, queries later for the wanted rows only
@@ -420,7 +418,7 @@ class Model:
         rows += layer["step_bias"][tt][:, None, :]  # out_proj bias + linear_tmp(t_emb)
         if c_part is not None:
             rows[:c_end] += self._control(layer, l, rows[:c_end], c_part)
-        u = _standardize_1(rows).reshape(b * r, d + 1) @ layer["w1b"]  # [b r, d + 1] -> [b r, d_ff]
+        u = _standardize_with_ones(rows).reshape(b * r, d + 1) @ layer["w1b"]  # [b r, d + 1] -> [b r, d_ff]
         rows += (_gelu(u) @ layer["w2"]).reshape(b, r, d)
         rows += layer["b2"]
 
@@ -428,7 +426,7 @@ class Model:
         """Cross-attention to the insole embeddings; head i sees component i only.  [b, n, d] -> [b, n, d]"""
         b, n, d = h.shape
         dk = d // bundle.CROSS_HEADS
-        q = _standardize_1(h).reshape(b * n, d + 1) @ layer["q_wb"]
+        q = _standardize_with_ones(h).reshape(b * n, d + 1) @ layer["q_wb"]
         q = q.reshape(b, n, bundle.CROSS_HEADS, dk).transpose(0, 2, 1, 3)  # [b, 8, n, dk] view
         return (_attend(q, cond.keys[l], cond.values[l]) @ layer["o_w"]).reshape(b, n, d)
 

@@ -54,3 +54,27 @@ def test_a_rendezvous_after_abort_is_broken():
     meet.abort()
     with pytest.raises(Broken):
         meet.wait(1)
+
+
+def test_a_models_threads_end_with_it(tmp_path):
+    import gc
+
+    from test_bench import SMALL
+
+    from s2m_embedded import load_model
+    from s2m_embedded.cmd_bench import random_bundle
+
+    def crew_threads():
+        return sum(t.name == "s2m-crew" and t.is_alive() for t in threading.enumerate())
+
+    path = random_bundle(tmp_path / "m.s2m.npz", SMALL)
+    before = crew_threads()
+    model = load_model(path, threads=3)
+    assert crew_threads() == before + 2
+    del model
+    gc.collect()
+    for _ in range(100):
+        if crew_threads() == before:
+            break
+        threading.Event().wait(0.01)
+    assert crew_threads() == before
