@@ -225,7 +225,8 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
     Windows run in chunks of `batch` (default 2) denoised together, one batched network call per
     step. With several threads, each thread runs whole chunks (two windows give its matrix
     products 600 rows, which amortises BLAS's packing of the weights; more stop fitting the
-    caches), one step behind the chunk before.
+    caches), one step behind the chunk before. An injected `noise` is then called from those
+    threads (each window's draws from one thread, in order).
     """
     batch = max(1, batch or 2)
     raw = _check_insole(insole_raw)
