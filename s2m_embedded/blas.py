@@ -53,6 +53,12 @@ def controllable() -> bool:
     return _API is not None
 
 
+def set_threads(n: int) -> None:
+    """Set the BLAS thread count for good (a worker process that only ever runs one thread)."""
+    if _API is not None:
+        _API[0](n)
+
+
 @contextmanager
 def single_threaded() -> Iterator[None]:
     """BLAS runs one thread per call inside this block (re-entrant, thread-safe)."""

@@ -12,6 +12,7 @@ heads, 8 cross-attention heads (one per insole component), dk = d / 8.
 """
 from __future__ import annotations
 
+import os
 import threading
 import weakref
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from .crew import Crew, Rendezvous
 from .errors import S2MError
 from .kernels import default_threads, dot_bound, gelu_, softmax_rows_, standardize_
 from .normalizer import Normalizer
+from .workers import Arena, WorkerProcesses
 
 F32 = np.float32
 # Slices of the 50 insole features feeding the 8 conditioning MLPs, in the network's order (§1).
@@ -33,6 +35,19 @@ CONDITION_SLICES = (slice(8, 16), slice(0, 8), slice(16, 22), slice(22, 25),
                     slice(33, 41), slice(25, 33), slice(41, 47), slice(47, 50))
 IMU_FEATURES = np.r_[16:22, 41:47]  # both IMUs: the displacement predictor's input
 POSE_PARTS = ((0, 12, "left_leg"), (12, 24, "right_leg"), (24, 63, "body"))
+ARENA_WINDOWS = 4  # windows per call shared with worker processes (more run in groups of 4)
+PARALLEL_MODES = ("processes", "threads")
+
+
+def _parallel_mode(requested: Optional[str]) -> str:
+    """How a step uses several cores: `requested`, else $S2M_PARALLEL, else processes where
+    the OS can fork (Linux, macOS), threads elsewhere."""
+    mode = requested or os.environ.get("S2M_PARALLEL") or ("processes" if hasattr(os, "fork") else "threads")
+    if mode not in PARALLEL_MODES:
+        raise S2MError(f"parallel mode {mode!r} unknown; use one of {', '.join(PARALLEL_MODES)}")
+    if mode == "processes" and not hasattr(os, "fork"):
+        raise S2MError("parallel mode 'processes' needs os.fork (Linux, macOS); use 'threads'")
+    return mode
 
 
 @dataclass
@@ -234,7 +249,7 @@ class Model:
     """A loaded Step2Motion model. Thread-compatible: calls may run concurrently on one Model."""
 
     def __init__(self, manifest: Dict[str, Any], arrays: Dict[str, Dict[str, np.ndarray]],
-                 threads: Optional[int] = None, path: Optional[Path] = None) -> None:
+                 threads: Optional[int] = None, path: Optional[Path] = None, parallel: Optional[str] = None) -> None:
         self.manifest = manifest
         self.config: Dict[str, Any] = manifest["config"]
         self.normalizer = Normalizer.from_manifest(manifest["normalizer"])
@@ -242,13 +257,37 @@ class Model:
         self.path = path
         self.threads = max(1, threads if threads is not None else default_threads())
         keep_freed_memory()  # the step's temporaries are reused, not page-faulted in again
-        # our own threads split each step; BLAS runs single-threaded inside them (see blas.py)
-        self._crew = Crew(self.threads) if self.threads > 1 and blas.controllable() else None
-        if self._crew is not None:  # its threads end with the model
-            weakref.finalize(self, self._crew.close)
         self._prior = _prepare_prior(arrays["model_prior"], arrays["model"], self.config)
         self._cond = _prepare_cond(arrays["model"], self.config)
         self._trans = _prepare_trans(arrays["model_trans"], self.config)
+        self.parallel = _parallel_mode(parallel) if self.threads > 1 and blas.controllable() else "none"
+        # Each step is split over `threads` cores; BLAS runs single-threaded inside each share
+        # (blas.py). Processes by default (workers.py: threads lose 15-20 % to the GIL), forked
+        # now that the prepared weights exist, so the children inherit them.
+        self._crew: Optional[Crew] = None
+        self._pool: Optional[WorkerProcesses] = None
+        if self.parallel == "threads":
+            self._crew = Crew(self.threads)
+            weakref.finalize(self, self._crew.close)  # its threads end with the model
+        elif self.parallel == "processes":
+            self._shared = self._arena()  # before forking: the children use it as it is
+            self._arena_cond: Any = None  # (condition, first window, windows) now in the arena
+            self._pool = WorkerProcesses(self.threads - 1, self._shared, self._share)
+            weakref.finalize(self, self._pool.close)  # so do its processes
+
+    def _arena(self) -> Arena:
+        """Shared memory for ARENA_WINDOWS windows: token rows, keys and values, the condition."""
+        P = self._prior
+        L, W, d, H = len(P["layers"]), P["W"], P["d"], P["layers"][0]["attn"]["heads"]
+        N, Bc, dk = 3 * W, ARENA_WINDOWS, d // bundle.CROSS_HEADS
+        return Arena({"h": (Bc, N, d), "kv": (L, 2, Bc, H, N, d // H), "y": (Bc, N, d + 1),
+                      "cond_k": (L, Bc, bundle.CROSS_HEADS, W, dk), "cond_v": (L, Bc, bundle.CROSS_HEADS, W, dk)},
+                     {"t": (Bc,)})
+
+    @property
+    def workers(self) -> Optional[WorkerProcesses]:
+        """The worker processes sharing each step (None unless parallel == "processes")."""
+        return self._pool
 
     @property
     def crew(self) -> Optional[Crew]:
@@ -339,8 +378,19 @@ class Model:
         every row's keys and values exist.
         """
         B, N, d = h.shape
-        n = 1 if self._crew is None else min(threads or self.threads, self.threads, max(B, N // 64))
-        if n == 1:
+        n = 1 if self.parallel == "none" else min(threads or self.threads, self.threads, max(B, N // 64))
+        if n > 1 and self._pool is not None:
+            if self._pool.acquire():  # not busy with another thread's call
+                try:
+                    with blas.single_threaded():
+                        for g in range(0, B, ARENA_WINDOWS):
+                            self._run_in_processes(h[g: g + ARENA_WINDOWS], tt[g: g + ARENA_WINDOWS],
+                                                   cond, n_cond, g, keep_from, n)
+                finally:
+                    self._pool.release()
+                return
+            n = 1
+        if n == 1 or self._crew is None:
             with blas.single_threaded():  # one thread means one core, BLAS included
                 self._layers(h, tt, cond, n_cond, slice(0, B), slice(0, N), None, None,
                              _wanted_rows(N, keep_from), None)
@@ -368,6 +418,50 @@ class Model:
 
         with blas.single_threaded():
             self._crew.run(work, parts)  # type: ignore[union-attr]
+
+    def _run_in_processes(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int, g: int,
+                          keep_from: int, n: int) -> None:
+        """Windows g.. of a call (at most ARENA_WINDOWS, h [b, N, d] in place) split over this
+        process and n - 1 workers: whole windows each when that is equal work, else token rows."""
+        A = self._shared
+        B, N, _ = h.shape
+        c = max(0, min(n_cond - g, B))  # windows of this group that are conditioned
+        A["h"][:B] = h
+        A["t"][:B] = tt
+        held = self._arena_cond
+        if c and not (held is not None and held[0] is cond and held[1:] == (g, c)):
+            self._arena_cond = (cond, g, c)  # a sampler passes one condition to all its steps
+            for l in range(len(self._prior["layers"])):
+                A["cond_k"][l, :c] = cond.keys[l][g: g + c]  # type: ignore[union-attr]
+                A["cond_v"][l, :c] = cond.values[l][g: g + c]  # type: ignore[union-attr]
+        n = min(n, max(B, N // 64))
+        n_wanted = len(_wanted_rows(N, keep_from))
+        if B % n == 0 and c in (0, B):  # equal shares of equal work: no meetings
+            jobs = [(B, c, keep_from, slice(B * i // n, B * (i + 1) // n), slice(0, N), (0, n_wanted), False)
+                    for i in range(n)]
+        else:
+            jobs = [(B, c, keep_from, slice(0, B), slice(N * i // n, N * (i + 1) // n),
+                     (n_wanted * i // n, n_wanted * (i + 1) // n), True) for i in range(n)]
+        if n == 1:  # too few rows to share (a last group of one small window)
+            self._share(jobs[0], None)
+        else:
+            self._pool.run(jobs[1:], lambda meet: self._share(jobs[0], meet))  # type: ignore[union-attr]
+        h[:] = A["h"][:B]
+
+    def _share(self, job: Tuple[int, int, int, slice, slice, Tuple[int, int], bool], meet: Any) -> None:
+        """One process's share of a call, all of it in the shared arena (parent and workers alike)."""
+        A = self._shared
+        B, c, keep_from, bs, rs, (s0, s1), meets = job
+        cond = None
+        if c:
+            L = len(self._prior["layers"])
+            cond = Condition(np.empty((c, 0), F32), tuple(A["cond_k"][l, :c] for l in range(L)),
+                             tuple(A["cond_v"][l, :c] for l in range(L)))
+        N = A["h"].shape[1]
+        wanted = _wanted_rows(N, keep_from)
+        shared = (A["kv"][:, :, :B], A["y"][:B]) if meets else None
+        self._layers(A["h"][:B], A["t"][:B], cond, c, bs, rs, None if meet is None else (meet, 0),
+                     shared, wanted, wanted[s0:s1])
 
     def _layers(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int, bs: slice,
                 rs: slice, meet: Optional[Tuple[Rendezvous, int]], shared: Optional[Tuple[np.ndarray, np.ndarray]],
@@ -467,7 +561,11 @@ class Model:
         return c
 
 
-def load_model(path: str | Path, threads: Optional[int] = None) -> Model:
-    """Load an `.s2m.npz` bundle written by s2m-convert (validated: format, version, shapes)."""
+def load_model(path: str | Path, threads: Optional[int] = None, parallel: Optional[str] = None) -> Model:
+    """Load an `.s2m.npz` bundle written by s2m-convert (validated: format, version, shapes).
+
+    threads: cores each step uses (default: $S2M_THREADS, else all this process may use).
+    parallel: "processes" (default where os.fork exists) or "threads" (see workers.py).
+    """
     manifest, arrays = bundle.read(path)
-    return Model(manifest, arrays, threads=threads, path=Path(path))
+    return Model(manifest, arrays, threads=threads, path=Path(path), parallel=parallel)

@@ -69,7 +69,7 @@ def test_a_models_threads_end_with_it(tmp_path):
 
     path = random_bundle(tmp_path / "m.s2m.npz", SMALL)
     before = crew_threads()
-    model = load_model(path, threads=3)
+    model = load_model(path, threads=3, parallel="threads")
     assert crew_threads() == before + 2
     del model
     gc.collect()

@@ -178,15 +178,30 @@ def test_chunk_pipeline_across_threads_equals_one_thread(small) -> None:
     raw = _raw(small, 113, seed=4)  # 10 windows, the last one shifted to the clip end
     ref = reconstruct(one, raw, seed=3)
     for threads, batch in ((2, 2), (3, 1), (2, 3)):
-        many = load_model(small.path, threads=threads)
+        many = load_model(small.path, threads=threads, parallel="threads")
         assert many.crew is not None and many.crew.n == threads
         got = reconstruct(many, raw, seed=3, batch=batch)
         assert np.abs(got.poses_normalized - ref.poses_normalized).max() < 1e-5, (threads, batch)
         assert np.abs(got.global_joints - ref.global_joints).max() < 1e-5
 
 
-def test_a_failing_chain_raises_and_does_not_hang(small) -> None:
-    many = load_model(small.path, threads=2)
+def test_windows_split_over_processes_equal_one_process(small) -> None:
+    """The default on Linux: each step's windows (or token rows) shared with forked workers."""
+    one = load_model(small.path, threads=1)
+    raw = _raw(small, 113, seed=4)
+    ref = reconstruct(one, raw, seed=3)
+    for threads, batch in ((2, 2), (3, 1), (2, 3), (2, 5)):  # 5: more windows than the shared arena holds
+        many = load_model(small.path, threads=threads, parallel="processes")
+        assert many.workers is not None and len(many.workers.children) == threads - 1
+        got = reconstruct(many, raw, seed=3, batch=batch)
+        assert np.abs(got.poses_normalized - ref.poses_normalized).max() < 1e-5, (threads, batch)
+        guided = reconstruct(many, raw, seed=3, batch=batch, w=0.5)  # conditioned + unconditioned rows
+        assert np.abs(guided.poses_normalized - reconstruct(one, raw, seed=3, w=0.5).poses_normalized).max() < 1e-5
+
+
+@pytest.mark.parametrize("parallel", ["threads", "processes"])
+def test_a_failing_chain_raises_and_does_not_hang(small, parallel) -> None:
+    many = load_model(small.path, threads=2, parallel=parallel)
     seeded = SeededNoise(0, (small.window, 63))
 
     def noise(window: int, k: int) -> np.ndarray:
