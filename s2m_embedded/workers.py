@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import select
 import signal
 import struct
 import threading
@@ -48,10 +49,32 @@ class _Aborted(Exception):
     """The parent gave up on the job at a meeting (an error elsewhere)."""
 
 
+# How long a waiting process polls its pipe before it sleeps in the kernel. A sleeping process's
+# core idles, and on a virtual machine an idle core is halted and handed back to the host: waking
+# it took 0.05-2 ms (measured), against a step's 5-10 ms. Steps come every few ms, so a worker
+# polls through the gap between them; between live windows (up to the 1.67 s hop) it sleeps.
+SPIN_S = 0.02
+
+
+def _read(fd: int, n: int, spin_s: float = SPIN_S) -> bytes:
+    """Up to n bytes from a non-blocking pipe: polled for spin_s, then a blocking wait. b"" at EOF."""
+    deadline = None
+    while True:
+        try:
+            return os.read(fd, n)  # releases the GIL: the parent's other threads run meanwhile
+        except BlockingIOError:
+            pass
+        now = time.perf_counter()
+        if deadline is None:
+            deadline = now + spin_s
+        elif now > deadline:
+            select.select([fd], [], [])
+
+
 def _read_exact(fd: int, n: int) -> bytes:
     out = b""
     while len(out) < n:
-        chunk = os.read(fd, n - len(out))
+        chunk = _read(fd, n - len(out))
         if not chunk:
             return out
         out += chunk
@@ -98,7 +121,7 @@ class _ChildMeet:
 
     def wait(self, party: int) -> None:
         os.write(self.up, b"m")
-        token = os.read(self.down, 1)
+        token = _read(self.down, 1)
         if token == b"A":
             raise _Aborted()
         if token != b"g":
@@ -144,6 +167,7 @@ class WorkerProcesses:
                 os.close(down_w)
                 os.close(up_r)
                 _child_setup(keep=(down_r, up_w))
+                os.set_blocking(down_r, False)
                 os.write(up_w, b"r")  # set up: holds none of the parent's files any more
                 _serve(work, down_r, up_w)
                 code = 0
@@ -152,7 +176,8 @@ class WorkerProcesses:
         os.close(down_r)
         os.close(up_w)
         self.children.append(_Child(pid, down_w, up_r))
-        if os.read(up_r, 1) != b"r":
+        os.set_blocking(up_r, False)
+        if _read(up_r, 1, spin_s=0.0) != b"r":
             self.close()
             raise S2MError(f"worker process {pid} failed to start; use parallel='threads' or threads=1")
 
@@ -203,7 +228,7 @@ class WorkerProcesses:
 
     def _token(self, i: int) -> bytes:
         child = self.children[i]
-        token = os.read(child.up, 1)
+        token = _read(child.up, 1)
         if not token:
             self._break(f"worker process {child.pid} ended unexpectedly")
         if token == b"E":
@@ -297,7 +322,7 @@ def _child_setup(keep: Tuple[int, ...]) -> None:
 def _serve(work: Work, down: int, up: int) -> None:
     meet = _ChildMeet(down, up)
     while True:
-        token = os.read(down, 1)
+        token = _read(down, 1)
         if not token:
             return
         if token != b"J":
