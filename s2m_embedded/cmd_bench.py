@@ -4,8 +4,9 @@ Figures: ms per denoising step and seconds per live window (a steady-state windo
 its first half inpainted from the previous one, conditioning included), the live
 real-time factor (window time against the 1.67 s a 50-frame hop lasts at 30 Hz; below 1 keeps
 up), offline throughput on a 60 s sequence (seconds of motion per second), and this process's
-peak RSS. The torch side runs in a subprocess (`weights_tools.torch_baseline`) on the same
-cores, so this process never imports torch.
+peak RSS (with worker processes: theirs, and the proportional set size of all of them). The
+torch side runs in a subprocess (`weights_tools.torch_baseline`) on the same cores, so this
+process never imports torch.
 """
 from __future__ import annotations
 
@@ -74,6 +75,17 @@ def _time_window(model, steps: int, c: np.ndarray, repeats: int) -> Tuple[float,
     return min(times), float(np.median(times))
 
 
+def _pss_mb(pid: int) -> float:
+    """Proportional set size: each shared page divided among the processes that map it."""
+    try:
+        for line in open(f"/proc/{pid}/smaps_rollup"):
+            if line.startswith("Pss:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
+
+
 def _noise(model):
     from .noise import SeededNoise
     return SeededNoise(0, (model.window, 63))
@@ -114,7 +126,14 @@ def run(args: argparse.Namespace) -> int:
               f"{n / 30 / dt:6.2f} s of motion per s", flush=True)
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     res["peak_rss_mb"] = rss_mb
-    print(f"  peak RSS {rss_mb:.0f} MB", flush=True)
+    line = f"  peak RSS {rss_mb:.0f} MB"
+    if model.workers is not None:  # their own peaks; pages shared with this process count in both
+        workers = model.workers.child_rss_mb()
+        pss = sum(_pss_mb(pid) for pid in [os.getpid(), *(c.pid for c in model.workers.children)])
+        res["worker_peak_rss_mb"], res["pss_all_processes_mb"] = workers, pss
+        line += (f" (worker processes: {', '.join(f'{w:.0f}' for w in workers)} MB peak RSS each, counting the pages "
+                 f"they share with this one; all processes together now {pss:.0f} MB proportional set size)")
+    print(line, flush=True)
     if not args.no_torch:
         _torch_side(res, cfg, steps_list, args, threads)
     if args.json:

@@ -2,9 +2,8 @@
 
 A naive NumPy transformer at Step2Motion's size spends more time here than in matrix products:
 every NumPy operation is a pass over memory and a temporary. These kernels work in place on
-float32 buffers, and `RowSplitter` runs the same kernel on two halves of the rows in two
-threads (NumPy releases the GIL inside its loops), so both cores work on the elementwise part
-too, while BLAS already threads the matrix products.
+float32 buffers supplied by the caller. Several cores run them on their own share of the token
+rows (model.py, workers.py), so the elementwise work is split like the matrix products.
 """
 from __future__ import annotations
 

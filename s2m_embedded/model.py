@@ -35,7 +35,10 @@ CONDITION_SLICES = (slice(8, 16), slice(0, 8), slice(16, 22), slice(22, 25),
                     slice(33, 41), slice(25, 33), slice(41, 47), slice(47, 50))
 IMU_FEATURES = np.r_[16:22, 41:47]  # both IMUs: the displacement predictor's input
 POSE_PARTS = ((0, 12, "left_leg"), (12, 24, "right_leg"), (24, 63, "body"))
-ARENA_WINDOWS = 4  # windows per call shared with worker processes (more run in groups of 4)
+# Windows per core in one call shared with worker processes: two give each process's matrix
+# products 600 rows at the authors' size (60 s offline: 10.3 s at 50 steps against 11.2 s with
+# one window per core and 11.3-12.6 s with three or four, measured). Larger calls run in groups.
+WINDOWS_PER_CORE = 2
 PARALLEL_MODES = ("processes", "threads")
 
 
@@ -261,6 +264,8 @@ class Model:
         self._cond = _prepare_cond(arrays["model"], self.config)
         self._trans = _prepare_trans(arrays["model_trans"], self.config)
         self.parallel = _parallel_mode(parallel) if self.threads > 1 and blas.controllable() else "none"
+        # windows per network call that use every core best (reconstruct's default chunk)
+        self.call_windows = WINDOWS_PER_CORE * self.threads if self.parallel == "processes" else 2
         # Each step is split over `threads` cores; BLAS runs single-threaded inside each share
         # (blas.py). Processes by default (workers.py: threads lose 15-20 % to the GIL), forked
         # now that the prepared weights exist, so the children inherit them.
@@ -276,10 +281,10 @@ class Model:
             weakref.finalize(self, self._pool.close)  # so do its processes
 
     def _arena(self) -> Arena:
-        """Shared memory for ARENA_WINDOWS windows: token rows, keys and values, the condition."""
+        """Shared memory for `call_windows` windows: token rows, keys and values, the condition."""
         P = self._prior
         L, W, d, H = len(P["layers"]), P["W"], P["d"], P["layers"][0]["attn"]["heads"]
-        N, Bc, dk = 3 * W, ARENA_WINDOWS, d // bundle.CROSS_HEADS
+        N, Bc, dk = 3 * W, self.call_windows, d // bundle.CROSS_HEADS
         return Arena({"h": (Bc, N, d), "kv": (L, 2, Bc, H, N, d // H), "y": (Bc, N, d + 1),
                       "cond_k": (L, Bc, bundle.CROSS_HEADS, W, dk), "cond_v": (L, Bc, bundle.CROSS_HEADS, W, dk)},
                      {"t": (Bc,)})
@@ -369,13 +374,15 @@ class Model:
 
     def _run_parts(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int,
                    keep_from: int = 0, threads: Optional[int] = None) -> None:
-        """The transformer layers on h [B, N, d] in place, split over this model's threads.
+        """The transformer layers on h [B, N, d] in place, split over this model's cores
+        (worker processes, or threads with parallel="threads").
 
-        When the windows divide evenly into equal work, each thread takes whole windows (no
+        When the windows divide evenly into equal work, each core takes whole windows (no
         synchronisation at all). Otherwise (a live window, B = 1, or a guided pair whose
-        conditioned half costs more) each thread takes a block of token rows of every window:
-        everything but self-attention is row-local, so the threads meet once per layer, when
-        every row's keys and values exist.
+        conditioned half costs more) each core takes a block of token rows of every window:
+        everything but self-attention is row-local, so they meet once per layer, when every
+        row's keys and values exist. When the worker processes are busy with another thread's
+        call, this one runs in the calling thread alone.
         """
         B, N, d = h.shape
         n = 1 if self.parallel == "none" else min(threads or self.threads, self.threads, max(B, N // 64))
@@ -383,8 +390,9 @@ class Model:
             if self._pool.acquire():  # not busy with another thread's call
                 try:
                     with blas.single_threaded():
-                        for g in range(0, B, ARENA_WINDOWS):
-                            self._run_in_processes(h[g: g + ARENA_WINDOWS], tt[g: g + ARENA_WINDOWS],
+                        G = self.call_windows
+                        for g in range(0, B, G):
+                            self._run_in_processes(h[g: g + G], tt[g: g + G],
                                                    cond, n_cond, g, keep_from, n)
                 finally:
                     self._pool.release()
@@ -421,7 +429,7 @@ class Model:
 
     def _run_in_processes(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int, g: int,
                           keep_from: int, n: int) -> None:
-        """Windows g.. of a call (at most ARENA_WINDOWS, h [b, N, d] in place) split over this
+        """Windows g.. of a call (at most `call_windows`, h [b, N, d] in place) split over this
         process and n - 1 workers: whole windows each when that is equal work, else token rows."""
         A = self._shared
         B, N, _ = h.shape

@@ -222,13 +222,14 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
                 vertical_th: bool = False, batch: Optional[int] = None) -> Motion:
     """Reconstruct a whole recorded sequence: insole_raw [F, 50] dataset units -> exactly F poses.
 
-    Windows run in chunks of `batch` (default 2) denoised together, one batched network call per
-    step. With several threads, each thread runs whole chunks (two windows give its matrix
-    products 600 rows, which amortises BLAS's packing of the weights; more stop fitting the
-    caches), one step behind the chunk before. An injected `noise` is then called from those
-    threads (each window's draws from one thread, in order).
+    Windows run in chunks of `batch` denoised together, one batched network call per step
+    (default `model.call_windows`: two windows per core, whose matrix products of 600 rows
+    amortise BLAS's packing of the weights). With worker processes (the default on Linux) each
+    call's windows are shared between the processes; with parallel="threads" each thread runs
+    whole chunks of two, one step behind the chunk before, and an injected `noise` is then called
+    from those threads (each window's draws from one thread, in order).
     """
-    batch = max(1, batch or 2)
+    batch = max(1, batch or model.call_windows)
     raw = _check_insole(insole_raw)
     W = model.window
     plans = plan_windows(len(raw), W)
