@@ -358,19 +358,36 @@ class Model:
         if cond is not None and cond.batch != n_cond:
             raise S2MError(f"denoise: condition has batch {cond.batch}, x_t rows to condition {n_cond}")
         d = P["d"]
-        h = np.empty((B, 3, W, d), F32)
-        for i, (lo, hi, w_t, bias_pe) in enumerate(P["embed"]):
-            np.matmul(x[:, :, lo:hi], w_t, out=h[:, i])  # [B, W, k] -> [B, W, d]
-            h[:, i] += bias_pe
-        h = h.reshape(B, 3 * W, d)
-        self._run_parts(h, tt, cond, n_cond, keep_from, threads)
-        h = h.reshape(B, 3, W, d)
-        out = np.zeros((B, W, 63), F32)
-        f = keep_from
-        for i, (lo, hi, w_t, b) in enumerate(P["out"]):
-            np.matmul(h[:, i, f:], w_t, out=out[:, f:, lo:hi])
-            out[:, f:, lo:hi] += b
+        # A call that fits the shared arena is built there: the workers read it in place.
+        in_arena = (self._pool is not None and B <= self.call_windows and self._cores(B, threads) > 1
+                    and self._pool.acquire())
+        try:
+            h = self._shared["h"][:B].reshape(B, 3, W, d) if in_arena else np.empty((B, 3, W, d), F32)
+            for i, (lo, hi, w_t, bias_pe) in enumerate(P["embed"]):
+                np.matmul(x[:, :, lo:hi], w_t, out=h[:, i])  # [B, W, k] -> [B, W, d]
+                h[:, i] += bias_pe
+            h = h.reshape(B, 3 * W, d)
+            if in_arena:
+                with blas.single_threaded():
+                    self._run_in_processes(h, tt, cond, n_cond, 0, keep_from, self._cores(B, threads), True)
+            else:
+                self._run_parts(h, tt, cond, n_cond, keep_from, threads)
+            h = h.reshape(B, 3, W, d)
+            out = np.zeros((B, W, 63), F32)
+            f = keep_from
+            for i, (lo, hi, w_t, b) in enumerate(P["out"]):
+                np.matmul(h[:, i, f:], w_t, out=out[:, f:, lo:hi])
+                out[:, f:, lo:hi] += b
+        finally:
+            if in_arena:
+                self._pool.release()  # type: ignore[union-attr]
         return out
+
+    def _cores(self, B: int, threads: Optional[int]) -> int:
+        """Cores a call of B windows is split over: no more than `threads`, and >= 64 token rows each."""
+        if self.parallel == "none":
+            return 1
+        return min(threads or self.threads, self.threads, max(B, 3 * self._prior["W"] // 64))
 
     def _run_parts(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int,
                    keep_from: int = 0, threads: Optional[int] = None) -> None:
@@ -385,7 +402,7 @@ class Model:
         call, this one runs in the calling thread alone.
         """
         B, N, d = h.shape
-        n = 1 if self.parallel == "none" else min(threads or self.threads, self.threads, max(B, N // 64))
+        n = self._cores(B, threads)
         if n > 1 and self._pool is not None:
             if self._pool.acquire():  # not busy with another thread's call
                 try:
@@ -428,13 +445,15 @@ class Model:
             self._crew.run(work, parts)  # type: ignore[union-attr]
 
     def _run_in_processes(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int, g: int,
-                          keep_from: int, n: int) -> None:
+                          keep_from: int, n: int, in_arena: bool = False) -> None:
         """Windows g.. of a call (at most `call_windows`, h [b, N, d] in place) split over this
-        process and n - 1 workers: whole windows each when that is equal work, else token rows."""
+        process and n - 1 workers: whole windows each when that is equal work, else token rows.
+        in_arena: h is the arena's own buffer (no copies in and out)."""
         A = self._shared
         B, N, _ = h.shape
         c = max(0, min(n_cond - g, B))  # windows of this group that are conditioned
-        A["h"][:B] = h
+        if not in_arena:
+            A["h"][:B] = h
         A["t"][:B] = tt
         held = self._arena_cond
         if c and not (held is not None and held[0] is cond and held[1:] == (g, c)):
@@ -454,7 +473,8 @@ class Model:
             self._share(jobs[0], None)
         else:
             self._pool.run(jobs[1:], lambda meet: self._share(jobs[0], meet))  # type: ignore[union-attr]
-        h[:] = A["h"][:B]
+        if not in_arena:
+            h[:] = A["h"][:B]
 
     def _share(self, job: Tuple[int, int, int, slice, slice, Tuple[int, int], bool], meet: Any) -> None:
         """One process's share of a call, all of it in the shared arena (parent and workers alike)."""
