@@ -20,11 +20,12 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
 from . import bundle
+from .errors import S2MError
 from .model import load_model
 from .sequence import WindowPlan, _Sampler, reconstruct
 
@@ -57,6 +58,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--torch-offline-steps", default="200", help="step counts of the torch offline loop")
     p.add_argument("--no-torch", action="store_true", help="skip the PyTorch baseline")
     p.add_argument("--threads", type=int, default=None, help="threads (default: all cores)")
+    p.add_argument("--rounds", type=int, default=1,
+                   help="repeat numpy and torch in turn this many times; each figure is its best round")
     p.add_argument("--json", help="also write the figures to this JSON file")
 
 
@@ -92,6 +95,8 @@ def _noise(model):
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.rounds < 1:
+        raise S2MError(f"--rounds {args.rounds}: give at least 1")
     steps_list = [int(s) for s in args.steps.split(",") if s]
     offline_steps = [int(s) for s in (args.offline_steps or args.steps).split(",") if s]
     threads = args.threads or os.cpu_count() or 1
@@ -103,27 +108,45 @@ def run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(0)
     c = rng.standard_normal((1, W, 50)).astype(np.float32)
     _time_window(model, 3, c, 2)  # warm-up: thread pool, BLAS buffers
-    res: Dict[str, Any] = {"config": {k: cfg[k] for k in bundle.REQUIRED_CONFIG}, "threads": threads,
-                           "live": {}, "offline": {}}
+    res: Dict[str, Any] = {"config": {k: cfg[k] for k in bundle.REQUIRED_CONFIG}, "threads": threads}
     print(f"s2m bench: d={cfg['hidden_dim']} layers={cfg['num_layers']} W={W} T={cfg['diffusion_T']}, "
           f"{threads} threads, numpy {np.__version__}", flush=True)
-    for steps in steps_list:
-        s, med = _time_window(model, steps, c, max(3, 600 // steps))
-        res["live"][str(steps)] = {"s_per_window": s, "ms_per_step": s / steps * 1e3, "rtf": s / hop_s,
-                                   "median_ms_per_step": med / steps * 1e3}
-        print(f"  live    {steps:>4} steps: {s / steps * 1e3:7.2f} ms/step (median {med / steps * 1e3:5.2f})  "
-              f"{s:6.3f} s/window  real-time factor {s / hop_s:5.2f} (hop {hop_s:.2f} s)", flush=True)
     n = int(round(args.offline_seconds * 30))
     n = W + ((n - W) // (W // 2)) * (W // 2)  # same frames as the torch loop (which needs the hop grid)
     raw = (model.normalizer.insoles_mean + model.normalizer.insoles_std
            * rng.standard_normal((n, 50))).astype(np.float32)
-    for steps in offline_steps:
-        t0 = time.perf_counter()
-        reconstruct(model, raw, steps=steps)
-        dt = time.perf_counter() - t0
-        res["offline"][str(steps)] = {"frames": n, "seconds": dt, "motion_s_per_s": n / 30 / dt}
-        print(f"  offline {steps:>4} steps: {n / 30:.1f} s of motion in {dt:6.2f} s = "
-              f"{n / 30 / dt:6.2f} s of motion per s", flush=True)
+    torch_ok = not args.no_torch and _torch_available()
+    rounds: List[Dict[str, Any]] = []
+    for r in range(args.rounds):
+        if args.rounds > 1:
+            print(f"  round {r + 1} of {args.rounds}:", flush=True)
+        rd: Dict[str, Any] = {"live": {}, "offline": {}}
+        for steps in steps_list:
+            s, med = _time_window(model, steps, c, max(3, 600 // steps))
+            rd["live"][str(steps)] = {"s_per_window": s, "ms_per_step": s / steps * 1e3, "rtf": s / hop_s,
+                                      "median_ms_per_step": med / steps * 1e3}
+            print(f"  live    {steps:>4} steps: {s / steps * 1e3:7.2f} ms/step (median {med / steps * 1e3:5.2f})  "
+                  f"{s:6.3f} s/window  real-time factor {s / hop_s:5.2f} (hop {hop_s:.2f} s)", flush=True)
+        for steps in offline_steps:
+            t0 = time.perf_counter()
+            reconstruct(model, raw, steps=steps)
+            dt = time.perf_counter() - t0
+            rd["offline"][str(steps)] = {"frames": n, "seconds": dt, "motion_s_per_s": n / 30 / dt}
+            print(f"  offline {steps:>4} steps: {n / 30:.1f} s of motion in {dt:6.2f} s = "
+                  f"{n / 30 / dt:6.2f} s of motion per s", flush=True)
+        if torch_ok:
+            tb = _torch_run(cfg, steps_list, args, threads)
+            if tb is not None:
+                rd["torch"] = tb
+                for steps, v in tb["authors"]["offline"].items():
+                    print(f"  torch, authors' loop, offline {steps:>4} steps: {v['seconds']:6.2f} s", flush=True)
+        rounds.append(rd)
+    # each figure: the best round (this VM's speed drifts by 20-30 % over minutes, both sides alike)
+    res["live"] = {k: min((rd["live"][k] for rd in rounds), key=lambda v: v["ms_per_step"]) for k in rounds[0]["live"]}
+    res["offline"] = {k: min((rd["offline"][k] for rd in rounds), key=lambda v: v["seconds"])
+                      for k in rounds[0]["offline"]}
+    if args.rounds > 1:
+        res["rounds"] = rounds
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     res["peak_rss_mb"] = rss_mb
     line = f"  peak RSS {rss_mb:.0f} MB"
@@ -134,18 +157,23 @@ def run(args: argparse.Namespace) -> int:
         line += (f" (worker processes: {', '.join(f'{w:.0f}' for w in workers)} MB peak RSS each, counting the pages "
                  f"they share with this one; all processes together now {pss:.0f} MB proportional set size)")
     print(line, flush=True)
-    if not args.no_torch:
-        _torch_side(res, cfg, steps_list, args, threads)
+    torch_rounds = [rd["torch"] for rd in rounds if "torch" in rd]
+    if torch_rounds:
+        _torch_report(res, torch_rounds, len(rounds))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
     return 0
 
 
-def _torch_side(res: Dict[str, Any], cfg: Dict[str, Any], steps_list: List[int], args: argparse.Namespace,
-                threads: int) -> None:
+def _torch_available() -> bool:
     if importlib.util.find_spec("torch") is None:
         print("  (torch not installed: no PyTorch baseline; pip install 's2m-embedded[parity]')")
-        return
+        return False
+    return True
+
+
+def _torch_run(cfg: Dict[str, Any], steps_list: List[int], args: argparse.Namespace,
+               threads: int) -> Optional[Dict[str, Any]]:
     print("  PyTorch reference, authors' sequential loop, same cores ...", flush=True)
     cmd = [sys.executable, "-m", "weights_tools.torch_baseline", "--config", json.dumps(cfg),
            "--steps", ",".join(map(str, steps_list)), "--offline-steps", args.torch_offline_steps,
@@ -153,13 +181,27 @@ def _torch_side(res: Dict[str, Any], cfg: Dict[str, Any], steps_list: List[int],
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         print(f"  torch baseline failed: {proc.stderr.strip().splitlines()[-1:]}")
-        return
-    tb = json.loads(proc.stdout.strip().splitlines()[-1])
+        return None
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _torch_report(res: Dict[str, Any], torch_rounds: List[Dict[str, Any]], n_rounds: int) -> None:
+    """The torch figures (best round) and numpy's ratio against each."""
+    first = torch_rounds[0]
+    tb: Dict[str, Any] = {"torch": first["torch"], "threads": first["threads"]}
+    for mode in ("authors", "hoisted"):
+        tb[mode] = {
+            "live": {k: min((t[mode]["live"][k] for t in torch_rounds), key=lambda v: v["ms_per_step"])
+                     for k in first[mode]["live"]},
+            "offline": {k: min((t[mode]["offline"][k] for t in torch_rounds), key=lambda v: v["seconds"])
+                        for k in first[mode]["offline"]},
+        }
     res["torch"] = tb
     res["ratios"] = {}
+    best = " (each side's best of its rounds)" if n_rounds > 1 else ""
     for mode, label in (("authors", "insole embedding in every step, as the authors' forward"),
                         ("hoisted", "insole embedding once per window")):
-        print(f"  torch {tb['torch']}, {tb['threads']} threads, {label}:")
+        print(f"  torch {tb['torch']}, {tb['threads']} threads, {label}{best}:")
         ratios: Dict[str, Any] = {"live": {}, "offline": {}}
         for steps, v in tb[mode]["live"].items():
             ours = res["live"].get(steps)

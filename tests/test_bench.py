@@ -46,3 +46,23 @@ def test_bench_runs_the_torch_reference_side_by_side(tmp_path):
         assert abs(r["offline"]["2"] - res["offline"]["2"]["motion_s_per_s"]
                    / tb["offline"]["2"]["motion_s_per_s"]) < 1e-9
     assert "as the authors' forward" in text and "x faster" in text
+
+
+def test_bench_rounds_take_each_sides_best(tmp_path):
+    require_torch()
+    text, res = _bench(tmp_path, "--rounds", "2")
+    assert len(res["rounds"]) == 2 and "round 2 of 2" in text
+    for steps in ("10", "2"):
+        per_round = [rd["live"][steps]["ms_per_step"] for rd in res["rounds"]]
+        assert res["live"][steps]["ms_per_step"] == min(per_round)
+        torch_rounds = [rd["torch"]["authors"]["live"][steps]["ms_per_step"] for rd in res["rounds"]]
+        assert res["torch"]["authors"]["live"][steps]["ms_per_step"] == min(torch_rounds)
+    assert res["offline"]["2"]["seconds"] == min(rd["offline"]["2"]["seconds"] for rd in res["rounds"])
+    assert "each side's best of its rounds" in text
+
+
+def test_bench_refuses_zero_rounds(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "s2m_embedded.cli", "bench", "--rounds", "0", "--no-torch"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--rounds 0: give at least 1" in proc.stderr
+    assert "Traceback" not in proc.stderr
