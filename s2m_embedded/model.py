@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import threading
+import warnings
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
@@ -357,6 +358,22 @@ class Model:
             raise S2MError(f"denoise: keep_from {keep_from} must be in 0..{W - 1}")
         if cond is not None and cond.batch != n_cond:
             raise S2MError(f"denoise: condition has batch {cond.batch}, x_t rows to condition {n_cond}")
+        pool_was_whole = self._pool is not None and self._pool.broken is None
+        try:
+            return self._denoise(x, tt, cond, n_cond, keep_from, threads)
+        except S2MError:
+            if not (pool_was_whole and self._pool.broken is not None):  # type: ignore[union-attr]
+                raise
+        # A worker process died during the call (the OOM killer, a stray signal): nothing of the
+        # call is kept; it runs again in this process, as every later call will.
+        warnings.warn(f"{self._pool.broken}; the model continues in this process only",  # type: ignore[union-attr]
+                      RuntimeWarning, stacklevel=2)
+        return self._denoise(x, tt, cond, n_cond, keep_from, 1)
+
+    def _denoise(self, x: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int, keep_from: int,
+                 threads: Optional[int]) -> np.ndarray:
+        P = self._prior
+        B, W, _ = x.shape
         d = P["d"]
         # A call that fits the shared arena is built there: the workers read it in place.
         in_arena = (self._pool is not None and B <= self.call_windows and self._cores(B, threads) > 1

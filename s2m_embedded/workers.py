@@ -16,7 +16,8 @@ rows' keys and values are in the arena: the children write b"m" and wait for b"g
 
 Pipes carry everything else too, so the kernel orders the shared-memory writes before the
 token that announces them (no reliance on x86's store order: boards are ARM). A child that
-dies closes its pipe: the parent reads EOF, says so, and the model falls back to one process.
+dies closes its pipe: the parent reads EOF, warns, and the model redoes the call and goes on in
+one process.
 A parent that dies closes the children's pipes: they read EOF and exit.
 
 Per-job protocol. Parent -> child: b"J" + header, later b"g" (go on) or b"A" (abort) at
@@ -303,8 +304,10 @@ def _reap(pid: int, grace_s: float = 2.0) -> None:
 # ---- the child's side -----------------------------------------------------------------
 def _child_setup(keep: Tuple[int, ...]) -> None:
     """Detach from the parent's terminal, files and signals: the child only computes."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # Ctrl-C and a service manager's SIGTERM reach the whole process group: they are the
+    # parent's to handle (it flushes what was reconstructed); a worker leaves at EOF on its pipe.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     devnull = os.open(os.devnull, os.O_RDWR)
     for fd in (0, 1, 2):
         os.dup2(devnull, fd)  # a parent's stdout pipe must reach EOF when the parent exits

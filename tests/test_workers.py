@@ -73,18 +73,18 @@ def test_workers_end_with_the_model(small_path):
     assert all(_gone(p) for p in pids)
 
 
-def test_a_killed_worker_is_reported_and_the_model_goes_on(small_path):
+def test_a_killed_worker_is_reported_and_the_call_still_succeeds(small_path):
     one = load_model(small_path, threads=1)
     model = load_model(small_path, threads=2, parallel="processes")
     x, cond = _inputs(one)
     pid = model.workers.children[0].pid
     os.kill(pid, signal.SIGKILL)  # what the kernel's OOM killer does
     assert _gone(pid)
-    with pytest.raises(S2MError, match=f"worker process {pid} ended unexpectedly; the model continues"):
-        model.denoise(x, 5, cond)
-    again = model.denoise(x, 5, cond)  # now in this process only, same numbers
-    assert np.abs(again - one.denoise(x, 5, cond)).max() < 1e-5
+    with pytest.warns(RuntimeWarning, match=f"worker process {pid} ended unexpectedly; the model continues"):
+        got = model.denoise(x, 5, cond)  # redone in this process: nothing of the broken call is kept
+    assert np.abs(got - one.denoise(x, 5, cond)).max() < 1e-5
     assert model.workers.children == []
+    assert np.abs(model.denoise(x, 4, cond) - one.denoise(x, 4, cond)).max() < 1e-5  # and so on, silently
 
 
 def test_workers_hold_none_of_the_parents_files(small_path):
@@ -112,16 +112,19 @@ def test_workers_exit_when_the_parent_dies(small_path, tmp_path):
     assert _gone(pid)  # it read EOF on its pipe and left
 
 
-def test_ctrl_c_is_left_to_the_parent(small_path):
-    """A terminal's Ctrl-C signals the whole process group; workers ignore it (the parent flushes
-    and ends them), so a SIGINT straight to a worker leaves it serving."""
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_and_sigterm_are_left_to_the_parent(small_path, sig):
+    """A terminal's Ctrl-C and a service manager's SIGTERM signal the whole process group; workers
+    ignore them (the parent flushes and ends them), so the signal straight to a worker leaves it serving."""
     model = load_model(small_path, threads=2, parallel="processes")
     pid = model.workers.children[0].pid
-    os.kill(pid, signal.SIGINT)
+    os.kill(pid, sig)
     time.sleep(0.2)
     assert _alive(pid)
     x, cond = _inputs(model)
+    jobs = model.workers.jobs
     assert np.abs(model.denoise(x, 3, cond) - load_model(small_path, threads=1).denoise(x, 3, cond)).max() < 1e-5
+    assert model.workers.jobs == jobs + 1
 
 
 def test_an_unknown_parallel_mode_is_refused(small_path):
