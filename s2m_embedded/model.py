@@ -286,7 +286,8 @@ class Model:
         P = self._prior
         L, W, d, H = len(P["layers"]), P["W"], P["d"], P["layers"][0]["attn"]["heads"]
         N, Bc, dk = 3 * W, self.call_windows, d // bundle.CROSS_HEADS
-        return Arena({"h": (Bc, N, d), "kv": (L, 2, Bc, H, N, d // H), "y": (Bc, N, d + 1),
+        return Arena({"x": (Bc, W, 63), "out": (Bc, W, 63),
+                      "h": (Bc, N, d), "kv": (L, 2, Bc, H, N, d // H), "y": (Bc, N, d + 1),
                       "cond_k": (L, Bc, bundle.CROSS_HEADS, W, dk), "cond_v": (L, Bc, bundle.CROSS_HEADS, W, dk)},
                      {"t": (Bc,)})
 
@@ -379,6 +380,15 @@ class Model:
         in_arena = (self._pool is not None and B <= self.call_windows and self._cores(B, threads) > 1
                     and self._pool.acquire())
         try:
+            n = self._cores(B, threads)
+            if in_arena and B % n == 0 and n_cond in (0, B):  # whole windows per process, inputs to outputs
+                A = self._shared
+                A["x"][:B] = x
+                with blas.single_threaded():
+                    self._run_in_processes(A["h"][:B], tt, cond, n_cond, 0, keep_from, n, True, whole=True)
+                out = np.zeros((B, W, 63), F32)
+                out[:, keep_from:] = A["out"][:B, keep_from:]
+                return out
             h = self._shared["h"][:B].reshape(B, 3, W, d) if in_arena else np.empty((B, 3, W, d), F32)
             for i, (lo, hi, w_t, bias_pe) in enumerate(P["embed"]):
                 np.matmul(x[:, :, lo:hi], w_t, out=h[:, i])  # [B, W, k] -> [B, W, d]
@@ -386,7 +396,7 @@ class Model:
             h = h.reshape(B, 3 * W, d)
             if in_arena:
                 with blas.single_threaded():
-                    self._run_in_processes(h, tt, cond, n_cond, 0, keep_from, self._cores(B, threads), True)
+                    self._run_in_processes(h, tt, cond, n_cond, 0, keep_from, n, True)
             else:
                 self._run_parts(h, tt, cond, n_cond, keep_from, threads)
             h = h.reshape(B, 3, W, d)
@@ -462,10 +472,11 @@ class Model:
             self._crew.run(work, parts)  # type: ignore[union-attr]
 
     def _run_in_processes(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int, g: int,
-                          keep_from: int, n: int, in_arena: bool = False) -> None:
+                          keep_from: int, n: int, in_arena: bool = False, whole: bool = False) -> None:
         """Windows g.. of a call (at most `call_windows`, h [b, N, d] in place) split over this
         process and n - 1 workers: whole windows each when that is equal work, else token rows.
-        in_arena: h is the arena's own buffer (no copies in and out)."""
+        in_arena: h is the arena's own buffer (no copies in and out). whole: each process also
+        embeds its windows' inputs (arena "x") and computes their outputs (arena "out")."""
         A = self._shared
         B, N, _ = h.shape
         c = max(0, min(n_cond - g, B))  # windows of this group that are conditioned
@@ -481,11 +492,12 @@ class Model:
         n = min(n, max(B, N // 64))
         n_wanted = len(_wanted_rows(N, keep_from))
         if B % n == 0 and c in (0, B):  # equal shares of equal work: no meetings
-            jobs = [(B, c, keep_from, slice(B * i // n, B * (i + 1) // n), slice(0, N), (0, n_wanted), False)
+            jobs = [(B, c, keep_from, slice(B * i // n, B * (i + 1) // n), slice(0, N), (0, n_wanted), False, whole)
                     for i in range(n)]
         else:
+            assert not whole
             jobs = [(B, c, keep_from, slice(0, B), slice(N * i // n, N * (i + 1) // n),
-                     (n_wanted * i // n, n_wanted * (i + 1) // n), True) for i in range(n)]
+                     (n_wanted * i // n, n_wanted * (i + 1) // n), True, False) for i in range(n)]
         if n == 1:  # too few rows to share (a last group of one small window)
             self._share(jobs[0], None)
         else:
@@ -493,10 +505,17 @@ class Model:
         if not in_arena:
             h[:] = A["h"][:B]
 
-    def _share(self, job: Tuple[int, int, int, slice, slice, Tuple[int, int], bool], meet: Any) -> None:
+    def _share(self, job: Tuple[int, int, int, slice, slice, Tuple[int, int], bool, bool], meet: Any) -> None:
         """One process's share of a call, all of it in the shared arena (parent and workers alike)."""
         A = self._shared
-        B, c, keep_from, bs, rs, (s0, s1), meets = job
+        B, c, keep_from, bs, rs, (s0, s1), meets, whole = job
+        P = self._prior
+        W, d = P["W"], P["d"]
+        if whole:  # this share's windows from inputs: embeddings (the parent's serial work otherwise)
+            x, h = A["x"][bs], A["h"][bs].reshape(-1, 3, W, d)
+            for i, (lo, hi, w_t, bias_pe) in enumerate(P["embed"]):
+                np.matmul(x[:, :, lo:hi], w_t, out=h[:, i])
+                h[:, i] += bias_pe
         cond = None
         if c:
             L = len(self._prior["layers"])
@@ -507,6 +526,11 @@ class Model:
         shared = (A["kv"][:, :, :B], A["y"][:B]) if meets else None
         self._layers(A["h"][:B], A["t"][:B], cond, c, bs, rs, None if meet is None else (meet, 0),
                      shared, wanted, wanted[s0:s1])
+        if whole:  # ... and outputs, frames keep_from.. (the caller zeroes the others)
+            h, out, f = A["h"][bs].reshape(-1, 3, W, d), A["out"][bs], keep_from
+            for i, (lo, hi, w_t, b) in enumerate(P["out"]):
+                np.matmul(h[:, i, f:], w_t, out=out[:, f:, lo:hi])
+                out[:, f:, lo:hi] += b
 
     def _layers(self, h: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int, bs: slice,
                 rs: slice, meet: Optional[Tuple[Rendezvous, int]], shared: Optional[Tuple[np.ndarray, np.ndarray]],

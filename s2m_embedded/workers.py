@@ -42,8 +42,9 @@ import numpy as np
 from .errors import S2MError
 
 F32 = np.float32
-# B, n_cond, keep_from, windows start/stop, rows start/stop, share of the wanted rows lo/hi, meets
-_HEADER = struct.Struct("<10q")
+# B, n_cond, keep_from, windows start/stop, rows start/stop, share of the wanted rows lo/hi, meets,
+# whole (the share embeds its windows' inputs and computes their outputs too)
+_HEADER = struct.Struct("<11q")
 
 
 class _Aborted(Exception):
@@ -136,7 +137,8 @@ class _Child:
         self.error: Optional[str] = None
 
 
-Job = Tuple[int, int, int, slice, slice, Tuple[int, int], bool]  # B, n_cond, keep_from, windows, rows, share, meets
+# B, n_cond, keep_from, windows, rows, share of the wanted rows, meets, whole
+Job = Tuple[int, int, int, slice, slice, Tuple[int, int], bool, bool]
 Work = Callable[[Job, Any], None]  # runs one share: (job, meet or None)
 
 
@@ -197,10 +199,10 @@ class WorkerProcesses:
         meets = jobs[0][6]
         self.jobs += 1
         for i, job in enumerate(jobs):
-            B, n_cond, keep_from, bs, rs, share, m = job
+            B, n_cond, keep_from, bs, rs, share, m, whole = job
             self.children[i].terminal, self.children[i].error = None, None
             self.send(i, b"J" + _HEADER.pack(B, n_cond, keep_from, bs.start, bs.stop, rs.start, rs.stop,
-                                             share[0], share[1], int(m)))
+                                             share[0], share[1], int(m), int(whole)))
         try:
             own(_ParentMeet(self, len(jobs)) if meets else None)
             for i in range(len(jobs)):
@@ -333,8 +335,8 @@ def _serve(work: Work, down: int, up: int) -> None:
         raw = _read_exact(down, _HEADER.size)
         if len(raw) < _HEADER.size:
             return
-        B, n_cond, keep_from, b0, b1, r0, r1, s0, s1, m = _HEADER.unpack(raw)
-        job = (B, n_cond, keep_from, slice(b0, b1), slice(r0, r1), (s0, s1), bool(m))
+        B, n_cond, keep_from, b0, b1, r0, r1, s0, s1, m, whole = _HEADER.unpack(raw)
+        job = (B, n_cond, keep_from, slice(b0, b1), slice(r0, r1), (s0, s1), bool(m), bool(whole))
         try:
             work(job, meet if m else None)
         except _Aborted:
