@@ -13,7 +13,7 @@ import numpy as np
 
 from s2m_embedded import blas
 from s2m_embedded.cmd_bench import AUTHORS_CONFIG, random_bundle
-from s2m_embedded.model import _attend, _gelu, _standardize_with_ones, load_model
+from s2m_embedded.model import _attend, _gelu, _standardize_folded, load_model
 
 
 def best_ms(f, n: int = 100) -> float:
@@ -39,7 +39,7 @@ def main() -> None:
     c = rng.standard_normal((1, 100, 50)).astype(np.float32)
     cond = m.condition(c)
     h = rng.standard_normal((1, N, d)).astype(np.float32)
-    y = _standardize_with_ones(h).reshape(N, d + 1).copy()  # with the ones column that carries the biases
+    y = _standardize_folded(h).reshape(N, d + 2).copy()  # folded form: the centring and the bias ride in the products
     qkv = y @ A["in_wb"]
     q, k, v = (qkv * np.float32(0.3)).reshape(1, N, 3, H, e).transpose(2, 0, 3, 1, 4)  # strided views, as in the model
     o = _attend(q, k, v)
@@ -47,7 +47,7 @@ def main() -> None:
     qc = (y @ L["q_wb"]).reshape(1, N, 8, d // 8).transpose(0, 2, 1, 3)
     with blas.single_threaded():
         stages = {
-            "LayerNorm (x3)": 3 * best_ms(lambda: _standardize_with_ones(h)),
+            "LayerNorm (x3)": 3 * best_ms(lambda: _standardize_folded(h)),
             "self-attn in_proj [300x257]@[257x768]": best_ms(lambda: y @ A["in_wb"]),
             "self-attn softmax(QK^T)V, 4 heads": best_ms(lambda: _attend(q, k, v)),
             "self-attn out_proj": best_ms(lambda: o @ A["out_w"]),

@@ -13,12 +13,18 @@ import os
 import numpy as np
 
 LN_EPS = 1e-5  # torch.nn.LayerNorm default, used by every norm of the authors' networks
+# The exponentials are powers of two: NumPy's float32 exp2 takes half the time of its exp
+# (measured: 96 against 184 us for 360,000 values), and the base change is free where the
+# exponent comes out of a product anyway: log2(e) is folded into the attention's query
+# weights (model.py) and into GELU's constant below. Softmax is base-independent:
+# softmax(s) = 2^(s log2 e) / sum 2^(s log2 e).
+LOG2E = 1.0 / math.log(2.0)
 # NumPy cannot set the CPU's flush-to-zero mode, and arithmetic on subnormal floats (below
-# 1.2e-38, what exp() of anything under -87 gives) is ~100x slower on x86 and ARM alike; so
-# exponents are floored at -80. exp(-80) = 1.8e-35: invisible next to the 1 of a softmax row's
-# maximum or of GELU's x.
-EXP_FLOOR = np.float32(-80.0)
-EXP_SAFE = 80.0  # |s| below this: exp(s) is a normal float32 and sums of thousands stay finite
+# 1.2e-38, what 2^s gives for s under -126) is ~100x slower on x86 and ARM alike; so
+# softmax exponents are floored at -115. 2^-115 = 2.4e-35: invisible next to the 1 of a
+# softmax row's maximum.
+EXP2_FLOOR = np.float32(-115.0)
+EXP2_SAFE = 115.0  # |s| below this: 2^s is a normal float32 and sums of thousands stay finite
 
 # Normal upper tail Q(a) = phi(a) * t * P(t), t = 1 / (1 + p a), a >= 0: the classic five-term
 # approximation of the normal distribution (Abramowitz & Stegun 26.2.17, |error| < 7.5e-8,
@@ -26,6 +32,8 @@ EXP_SAFE = 80.0  # |s| below this: exp(s) is a normal float32 and sums of thousa
 _P = 0.2316419
 _B = np.array([0.319381530, -0.356563782, 1.781477937, -1.821255978, 1.330274429]) / math.sqrt(2 * math.pi)
 _B32 = [np.float32(b) for b in _B]
+_INV_P = np.float32(1.0 / _P)
+_HALF_LOG2E = np.float32(0.5 * LOG2E)
 
 
 _ONES: dict = {}
@@ -43,23 +51,26 @@ def gelu_(x: np.ndarray, a: np.ndarray, t: np.ndarray, poly: np.ndarray) -> np.n
     """Exact (erf) GELU, x * Phi(x), in place on x; a, t, poly are scratch of x's shape.
 
     gelu(x) = max(x, 0) - |x| Q(|x|), which is x - x Q(x) for x >= 0 and x Q(-x) = x Phi(x)
-    for x < 0, so one tail evaluation on |x| serves both signs.
+    for x < 0, so one tail evaluation on |x| serves both signs. Each line is one pass over
+    memory, so the algebra is arranged for few of them: 1 / (1 + p a) as (1/p) / (1/p + a),
+    phi's exp(-a^2 / 2) as a division by 2^(a^2 log2(e) / 2) (past |x| = 13.3 that is inf and
+    the tail exactly 0, with no subnormal and no clamp), max(x, 0) as (x + |x|) / 2.
     """
     np.abs(x, out=a)
-    np.multiply(a, np.float32(_P), out=t)
-    t += np.float32(1.0)
-    np.reciprocal(t, out=t)  # t = 1 / (1 + p |x|)
+    np.add(a, _INV_P, out=t)
+    np.divide(_INV_P, t, out=t)  # t = 1 / (1 + p |x|)
     np.multiply(t, _B32[4], out=poly)
     for b in _B32[3::-1]:
         poly += b
         poly *= t
-    np.multiply(a, a, out=t)  # t is free again: phi(|x|) without its constant, exp(-x^2 / 2)
-    t *= np.float32(-0.5)
-    np.maximum(t, EXP_FLOOR, out=t)  # no subnormal results: they slow every later pass ~100x
-    np.exp(t, out=t)
-    poly *= t
+    np.multiply(a, a, out=t)  # t is free again
+    t *= _HALF_LOG2E
+    with np.errstate(over="ignore"):  # inf is the intended value there (see above)
+        np.exp2(t, out=t)
+    poly /= t
     poly *= a  # |x| Q(|x|)
-    np.maximum(x, np.float32(0.0), out=x)
+    x += a
+    x *= np.float32(0.5)  # max(x, 0), exactly
     x -= poly
     return x
 
@@ -82,22 +93,60 @@ def standardize_(x: np.ndarray, out: np.ndarray) -> np.ndarray:
     return out
 
 
-def softmax_rows_(s: np.ndarray, bound: float = float("inf")) -> np.ndarray:
-    """exp(s - rowmax) in place over the last axis; returns the row sums [..., 1].
+FOLDED_COLS = 2  # columns standardize_folded_ appends: -mean / sigma, and a 1 for the bias
+CENTRING_LIMIT = 16.0  # mean^2 / var above this: centre explicitly (see standardize_folded_)
+
+
+def standardize_folded_(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """LayerNorm without affine in the form the linear layer after it absorbs: out [..., d + 2].
+
+    out[..., :d] = x / sigma and out[..., d] = -mean / sigma; the caller keeps out[..., d + 1]
+    at 1. Then out @ [W; 1^T W; b] = ((x - mean) / sigma) W + b: the matrix product does the
+    centring and adds the bias (model.py builds those weights). This replaces two broadcast
+    passes over the rows, which NumPy runs at half the speed of plain ones, by one (3x faster
+    than standardize_ on 600 rows of 256, measured). sigma comes from E[x^2] - mean^2; that
+    cancels badly only when |mean| is large against sigma (the official model's LayerNorm
+    inputs have mean^2 / var below 1), so rows past CENTRING_LIMIT are centred explicitly.
+    """
+    d = x.shape[-1]
+    body = out[..., :d]
+    mean = np.matmul(x, _ones(d))[..., 0]  # [...]: BLAS matvec row sums
+    mean *= np.float32(1.0 / d)
+    var = np.einsum("...i,...i->...", x, x)  # sum of squares without a temporary
+    var *= np.float32(1.0 / d)
+    mean2 = mean * mean
+    var -= mean2
+    src = x
+    if (mean2 > CENTRING_LIMIT * var).any():  # rare: the two-pass form, exact in any case
+        src = np.subtract(x, mean[..., None], out=body)
+        var = np.einsum("...i,...i->...", body, body)
+        var *= np.float32(1.0 / d)
+        mean = np.zeros_like(mean)
+    np.maximum(var, np.float32(0.0), out=var)
+    var += np.float32(LN_EPS)
+    np.sqrt(var, out=var)
+    r = np.reciprocal(var, out=var)  # 1 / sigma
+    np.einsum("...i,...->...i", src, r, out=body)  # einsum's row scaling: 1.5x a broadcast multiply
+    np.multiply(mean, r, out=out[..., d])
+    np.negative(out[..., d], out=out[..., d])
+    return out
+
+
+def softmax2_rows_(s: np.ndarray, bound: float = float("inf")) -> np.ndarray:
+    """2^(s - rowmax) in place over the last axis (s in log2 units); returns the row sums [..., 1].
 
     The division is left to the caller, who applies it to the much smaller (P V) product.
-    `bound` is an upper bound of |s| known to the caller: below EXP_SAFE, exp(s) can neither
+    `bound` is an upper bound of |s| known to the caller: below EXP2_SAFE, 2^s can neither
     overflow nor turn subnormal, so the max-subtraction (a reduction and two passes over
     s, the most expensive part of a softmax in NumPy) is skipped. The result is the same
     softmax up to rounding.
     """
-    if bound >= EXP_SAFE:
+    if bound >= EXP2_SAFE:
         m = s.max(axis=-1, keepdims=True)
         np.subtract(s, m, out=s)
-        np.maximum(s, EXP_FLOOR, out=s)  # exp(-80) = 1.8e-35 stays a normal float32 (see EXP_FLOOR)
-    np.exp(s, out=s)
+        np.maximum(s, EXP2_FLOOR, out=s)  # 2^-115 = 2.4e-35 stays a normal float32 (see EXP2_FLOOR)
+    np.exp2(s, out=s)
     return np.matmul(s, _ones(s.shape[-1]))  # row sums: a BLAS matvec is ~4x faster than .sum(-1)
-
 
 
 def dot_bound(q: np.ndarray, k: np.ndarray) -> float:

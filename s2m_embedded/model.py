@@ -26,7 +26,16 @@ from . import blas, bundle
 from .allocator import keep_freed_memory
 from .crew import Crew, Rendezvous
 from .errors import S2MError
-from .kernels import default_threads, dot_bound, gelu_, softmax_rows_, standardize_
+from .kernels import (
+    FOLDED_COLS,
+    LOG2E,
+    default_threads,
+    dot_bound,
+    gelu_,
+    softmax2_rows_,
+    standardize_,
+    standardize_folded_,
+)
 from .normalizer import Normalizer
 from .workers import Arena, WorkerProcesses
 
@@ -118,19 +127,20 @@ def _gelu(x: np.ndarray) -> np.ndarray:
     return x
 
 
-def _with_bias_row(w_t: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """[in, out] weights and [out] bias -> [in + 1, out], for inputs with a ones column."""
-    return np.ascontiguousarray(np.vstack([w_t, b[None]]), F32)
+def _folded(w_t: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[in, out] weights and [out] bias of a linear after a LayerNorm -> [in + 2, out]: W, the
+    column sums 1^T W (which centre the input: kernels.standardize_folded_), and b."""
+    w64 = w_t.astype(np.float64)
+    return np.ascontiguousarray(np.vstack([w_t, w64.sum(axis=0)[None], b[None]]), F32)
 
 
-def _standardize_with_ones(x: np.ndarray) -> np.ndarray:
-    """LayerNorm without affine, plus a ones column for the next linear's bias.  [..., d] -> [..., d + 1]
+def _standardize_folded(x: np.ndarray) -> np.ndarray:
+    """LayerNorm without affine, in folded form for the next linear (`_folded` weights).  [..., d] -> [..., d + 2]
 
     The result lives in a per-thread buffer: every caller consumes it at once (a matmul).
     """
-    out = _scratch(x.shape[:-1] + (x.shape[-1] + 1,), "norm+1", ones_column=True)
-    standardize_(x, out[..., :-1])
-    return out
+    out = _scratch(x.shape[:-1] + (x.shape[-1] + FOLDED_COLS,), "norm+2", ones_column=True)
+    return standardize_folded_(x, out)
 
 
 def _standardize(x: np.ndarray) -> np.ndarray:
@@ -142,7 +152,8 @@ def _standardize(x: np.ndarray) -> np.ndarray:
 
 
 def _attend(q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """softmax(q k^T) v per head, the scale already in q, heads concatenated per token.
+    """softmax(q k^T) v per head, q in log2 units (scale and log2(e) already in it), heads
+    concatenated per token.
 
     q [b, h, Nq, e], k, v [b, h, Nk, e] -> [b Nq, h e]. q, k, v may be strided views of a
     packed projection (BLAS reads them in place); the heads' outputs are written straight into
@@ -152,9 +163,11 @@ def _attend(q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
     out = np.empty((b, nq, h, e), F32)
     for i in range(b):  # one window's weights at a time stay in the core's cache (2-8 % faster)
         s = np.matmul(q[i], k[i].swapaxes(-1, -2))  # [h, Nq, Nk]
-        sums = softmax_rows_(s, dot_bound(q[i], k[i]))
-        o = np.matmul(s, v[i], out=out[i].transpose(1, 0, 2))  # [h, Nq, e] view of the rows
-        o /= sums  # normalise the small [Nq, e] product rather than the [Nq, Nk] weights
+        sums = softmax2_rows_(s, dot_bound(q[i], k[i]))  # [h, Nq, 1]
+        np.matmul(s, v[i], out=out[i].transpose(1, 0, 2))  # [h, Nq, e] view of the rows
+        # normalise the small [Nq, e] product rather than the [Nq, Nk] weights, token-major
+        # (contiguous rows: half the time of the same product on the head-major view)
+        out[i] *= np.reciprocal(sums).transpose(1, 0, 2)  # [Nq, h, e] *= [Nq, h, 1]
     return out.reshape(b * nq, h * e)
 
 
@@ -173,11 +186,11 @@ def _prepare_mha(p: Dict[str, np.ndarray], prefix: str, norm: Optional[str], hea
     if norm is not None:
         in_w, in_b = _fold_norm(p, norm, in_w, in_b)
     d = in_w.shape[0]
-    scale = F32(1.0 / np.sqrt(d // heads))
+    scale = F32(LOG2E / np.sqrt(d // heads))  # softmax runs in base 2 (kernels.py)
     in_w[:, :d] *= scale
     in_b[:d] *= scale
     out_w, out_b = _lin(p, f"{prefix}.out_proj")
-    return {"heads": heads, "in_w": in_w, "in_b": in_b, "in_wb": _with_bias_row(in_w, in_b),
+    return {"heads": heads, "in_w": in_w, "in_b": in_b, "in_wb": _folded(in_w, in_b),
             "out_w": out_w, "out_b": out_b}
 
 
@@ -208,11 +221,11 @@ def _prepare_prior(p: Dict[str, np.ndarray], cond: Dict[str, np.ndarray], cfg: D
         q_w = np.ascontiguousarray(cond[f"{ca}.proj_q"].transpose(1, 0, 2).reshape(d, d))
         q_b = cond[f"{ca}.bias_q"].reshape(d)
         q_w, q_b = _fold_norm(cond, f"{pre}.norm", q_w, q_b)
-        q_w *= F32(1.0 / np.sqrt(dk))
-        q_b *= F32(1.0 / np.sqrt(dk))
+        q_w *= F32(LOG2E / np.sqrt(dk))  # base-2 softmax, as in _prepare_mha
+        q_b *= F32(LOG2E / np.sqrt(dk))
         layers.append({
-            "attn": attn, "step_bias": step_bias, "w1b": _with_bias_row(w1, b1), "w2": w2l, "b2": b2l,
-            "q_wb": _with_bias_row(q_w, q_b), "o_w": np.ascontiguousarray(cond[f"{ca}.output_proj.weight"].T),
+            "attn": attn, "step_bias": step_bias, "w1b": _folded(w1, b1), "w2": w2l, "b2": b2l,
+            "q_wb": _folded(q_w, q_b), "o_w": np.ascontiguousarray(cond[f"{ca}.output_proj.weight"].T),
         })
     out = [(lo, hi, *_lin(p, f"out_proj_{name}")) for lo, hi, name in POSE_PARTS]
     return {"embed": embed, "layers": layers, "out": out, "W": W, "T": T, "d": d}
@@ -287,7 +300,7 @@ class Model:
         L, W, d, H = len(P["layers"]), P["W"], P["d"], P["layers"][0]["attn"]["heads"]
         N, Bc, dk = 3 * W, self.call_windows, d // bundle.CROSS_HEADS
         return Arena({"x": (Bc, W, 63), "out": (Bc, W, 63),
-                      "h": (Bc, N, d), "kv": (L, 2, Bc, H, N, d // H), "y": (Bc, N, d + 1),
+                      "h": (Bc, N, d), "kv": (L, 2, Bc, H, N, d // H), "y": (Bc, N, d + FOLDED_COLS),
                       "cond_k": (L, Bc, bundle.CROSS_HEADS, W, dk), "cond_v": (L, Bc, bundle.CROSS_HEADS, W, dk)},
                      {"t": (Bc,)})
 
@@ -457,7 +470,7 @@ class Model:
             meet = Rendezvous(n)
             L, H = len(self._prior["layers"]), self._prior["layers"][0]["attn"]["heads"]
             # per layer, so no thread overwrites keys in use; plus the last layer's normalized rows
-            kv = (np.empty((L, 2, B, H, N, d // H), F32), np.empty((B, N, d + 1), F32))
+            kv = (np.empty((L, 2, B, H, N, d // H), F32), np.empty((B, N, d + FOLDED_COLS), F32))
 
         def work(part: Tuple[int, slice, slice, np.ndarray]) -> None:
             i, bs, rs, share = part
@@ -551,9 +564,9 @@ class Model:
             H = attn["heads"]
             e = d // H
             partial = l == len(layers) - 1 and len(wanted) < h.shape[1]
-            y = _standardize_with_ones(own).reshape(b * n, d + 1)
+            y = _standardize_folded(own).reshape(b * n, d + FOLDED_COLS)
             if not partial:
-                qkv = y @ attn["in_wb"]  # [b n, d + 1] -> [b n, 3d], bias included
+                qkv = y @ attn["in_wb"]  # [b n, d + 2] -> [b n, 3d], centring and bias included
             else:  # keys and values of every row, queries later for the wanted rows only
                 qkv = y @ attn["in_wb"][:, d:]  # [b n, 2d]
             qkv = qkv.reshape(b, n, -1, H, e).transpose(2, 0, 3, 1, 4)  # [3 or 2, b, H, n, e] view
@@ -564,15 +577,15 @@ class Model:
                 kv, ybuf = shared
                 kv[l, :, bs, :, rs] = qkv[kv_at:]
                 if partial:
-                    ybuf[bs, rs] = y.reshape(b, n, d + 1)
+                    ybuf[bs, rs] = y.reshape(b, n, d + FOLDED_COLS)
                 meet[0].wait(meet[1])  # type: ignore[index]  # all rows' keys and values are in
                 k, v = kv[l, 0, bs], kv[l, 1, bs]
             if not partial:
                 self._row_block(own, qkv[0], k, v, layer, l, tt[bs], c_end, c_part)
                 continue
             rows = wanted if shared is None else share  # type: ignore[assignment]
-            ys = (y.reshape(b, n, d + 1) if shared is None else shared[1][bs])[:, rows]  # [b, r, d + 1]
-            q = ys.reshape(-1, d + 1) @ attn["in_wb"][:, :d]
+            ys = (y.reshape(b, n, d + FOLDED_COLS) if shared is None else shared[1][bs])[:, rows]  # [b, r, d + 2]
+            q = ys.reshape(-1, d + FOLDED_COLS) @ attn["in_wb"][:, :d]
             q = q.reshape(b, len(rows), H, e).transpose(0, 2, 1, 3)
             block = h[bs][:, rows] if shared is not None else own[:, rows]  # a copy: fancy index
             self._row_block(block, q, k, v, layer, l, tt[bs], c_end, c_part)
@@ -591,7 +604,7 @@ class Model:
         rows += layer["step_bias"][tt][:, None, :]  # out_proj bias + linear_tmp(t_emb)
         if c_part is not None:
             rows[:c_end] += self._control(layer, l, rows[:c_end], c_part)
-        u = _standardize_with_ones(rows).reshape(b * r, d + 1) @ layer["w1b"]  # [b r, d + 1] -> [b r, d_ff]
+        u = _standardize_folded(rows).reshape(b * r, d + FOLDED_COLS) @ layer["w1b"]  # [b r, d + 2] -> [b r, d_ff]
         rows += (_gelu(u) @ layer["w2"]).reshape(b, r, d)
         rows += layer["b2"]
 
@@ -599,7 +612,7 @@ class Model:
         """Cross-attention to the insole embeddings; head i sees component i only.  [b, n, d] -> [b, n, d]"""
         b, n, d = h.shape
         dk = d // bundle.CROSS_HEADS
-        q = _standardize_with_ones(h).reshape(b * n, d + 1) @ layer["q_wb"]
+        q = _standardize_folded(h).reshape(b * n, d + FOLDED_COLS) @ layer["q_wb"]
         q = q.reshape(b, n, bundle.CROSS_HEADS, dk).transpose(0, 2, 1, 3)  # [b, 8, n, dk] view
         return (_attend(q, cond.keys[l], cond.values[l]) @ layer["o_w"]).reshape(b, n, d)
 
