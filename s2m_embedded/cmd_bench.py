@@ -116,30 +116,58 @@ def run(args: argparse.Namespace) -> int:
     raw = (model.normalizer.insoles_mean + model.normalizer.insoles_std
            * rng.standard_normal((n, 50))).astype(np.float32)
     torch_ok = not args.no_torch and _torch_available()
+    torch_steps = [s for s in args.torch_offline_steps.split(",") if s]
+    # numpy's runs that torch is compared with go next to torch's: last in numpy's part of a round
+    offline_order = sorted(offline_steps, key=lambda s: str(s) in torch_steps)
     rounds: List[Dict[str, Any]] = []
     for r in range(args.rounds):
         if args.rounds > 1:
             print(f"  round {r + 1} of {args.rounds}:", flush=True)
         rd: Dict[str, Any] = {"live": {}, "offline": {}}
-        for steps in steps_list:
-            s, med = _time_window(model, steps, c, max(3, 600 // steps))
-            rd["live"][str(steps)] = {"s_per_window": s, "ms_per_step": s / steps * 1e3, "rtf": s / hop_s,
-                                      "median_ms_per_step": med / steps * 1e3}
-            print(f"  live    {steps:>4} steps: {s / steps * 1e3:7.2f} ms/step (median {med / steps * 1e3:5.2f})  "
-                  f"{s:6.3f} s/window  real-time factor {s / hop_s:5.2f} (hop {hop_s:.2f} s)", flush=True)
-        for steps in offline_steps:
-            t0 = time.perf_counter()
-            reconstruct(model, raw, steps=steps)
-            dt = time.perf_counter() - t0
-            rd["offline"][str(steps)] = {"frames": n, "seconds": dt, "motion_s_per_s": n / 30 / dt}
-            print(f"  offline {steps:>4} steps: {n / 30:.1f} s of motion in {dt:6.2f} s = "
-                  f"{n / 30 / dt:6.2f} s of motion per s", flush=True)
-        if torch_ok:
-            tb = _torch_run(cfg, steps_list, args, threads)
+
+        def numpy_live(rd: Dict[str, Any] = rd) -> None:
+            for steps in steps_list:
+                s, med = _time_window(model, steps, c, max(3, 600 // steps))
+                rd["live"][str(steps)] = {"s_per_window": s, "ms_per_step": s / steps * 1e3, "rtf": s / hop_s,
+                                          "median_ms_per_step": med / steps * 1e3}
+                print(f"  live    {steps:>4} steps: {s / steps * 1e3:7.2f} ms/step (median {med / steps * 1e3:5.2f})  "
+                      f"{s:6.3f} s/window  real-time factor {s / hop_s:5.2f} (hop {hop_s:.2f} s)", flush=True)
+
+        def numpy_offline(order: List[int], rd: Dict[str, Any] = rd) -> None:
+            for steps in order:
+                t0 = time.perf_counter()
+                reconstruct(model, raw, steps=steps)
+                dt = time.perf_counter() - t0
+                rd["offline"][str(steps)] = {"frames": n, "seconds": dt, "motion_s_per_s": n / 30 / dt}
+                print(f"  offline {steps:>4} steps: {n / 30:.1f} s of motion in {dt:6.2f} s = "
+                      f"{n / 30 / dt:6.2f} s of motion per s", flush=True)
+
+        def torch_side(offline_last: bool, rd: Dict[str, Any] = rd) -> None:
+            tb = _torch_run(cfg, steps_list, args, threads, offline_last) if torch_ok else None
             if tb is not None:
                 rd["torch"] = tb
                 for steps, v in tb["authors"]["offline"].items():
                     print(f"  torch, authors' loop, offline {steps:>4} steps: {v['seconds']:6.2f} s", flush=True)
+
+        # This VM's speed drifts by 20-30 % over minutes. The offline runs compared run back to
+        # back, and the order alternates (numpy then torch, torch then numpy), so neither side is
+        # always the one measured later.
+        if r % 2 == 0:
+            numpy_live()
+            numpy_offline(offline_order)
+            torch_side(offline_last=False)
+        else:
+            torch_side(offline_last=True)
+            numpy_offline(offline_order[::-1])
+            numpy_live()
+        if "torch" in rd:
+            rd["offline_ratio"] = {}
+            for steps, v in rd["torch"]["authors"]["offline"].items():
+                if steps in rd["offline"]:
+                    ratio = v["seconds"] / rd["offline"][steps]["seconds"]
+                    rd["offline_ratio"][steps] = ratio
+                    print(f"  this round, offline {steps} steps side by side: numpy {ratio:.2f}x faster "
+                          f"than the authors' loop", flush=True)
         rounds.append(rd)
     # each figure: the best round (this VM's speed drifts by 20-30 % over minutes, both sides alike)
     res["live"] = {k: min((rd["live"][k] for rd in rounds), key=lambda v: v["ms_per_step"]) for k in rounds[0]["live"]}
@@ -160,6 +188,11 @@ def run(args: argparse.Namespace) -> int:
     torch_rounds = [rd["torch"] for rd in rounds if "torch" in rd]
     if torch_rounds:
         _torch_report(res, torch_rounds, len(rounds))
+        per_round = [rd.get("offline_ratio", {}) for rd in rounds]
+        res["offline_ratio_per_round"] = per_round
+        for steps in per_round[0]:
+            figures = ", ".join(f"{p[steps]:.2f}x" for p in per_round if steps in p)
+            print(f"    offline {steps:>4} steps, each round's runs side by side: numpy {figures} faster")
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
     return 0
@@ -173,11 +206,13 @@ def _torch_available() -> bool:
 
 
 def _torch_run(cfg: Dict[str, Any], steps_list: List[int], args: argparse.Namespace,
-               threads: int) -> Optional[Dict[str, Any]]:
+               threads: int, offline_last: bool = False) -> Optional[Dict[str, Any]]:
     print("  PyTorch reference, authors' sequential loop, same cores ...", flush=True)
     cmd = [sys.executable, "-m", "weights_tools.torch_baseline", "--config", json.dumps(cfg),
            "--steps", ",".join(map(str, steps_list)), "--offline-steps", args.torch_offline_steps,
            "--offline-seconds", str(args.offline_seconds), "--threads", str(threads)]
+    if offline_last:
+        cmd.append("--offline-last")
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         print(f"  torch baseline failed: {proc.stderr.strip().splitlines()[-1:]}")

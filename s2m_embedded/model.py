@@ -373,16 +373,20 @@ class Model:
         if cond is not None and cond.batch != n_cond:
             raise S2MError(f"denoise: condition has batch {cond.batch}, x_t rows to condition {n_cond}")
         pool_was_whole = self._pool is not None and self._pool.broken is None
-        try:
-            return self._denoise(x, tt, cond, n_cond, keep_from, threads)
-        except S2MError:
-            if not (pool_was_whole and self._pool.broken is not None):  # type: ignore[union-attr]
-                raise
-        # A worker process died during the call (the OOM killer, a stray signal): nothing of the
-        # call is kept; it runs again in this process, as every later call will.
-        warnings.warn(f"{self._pool.broken}; the model continues in this process only",  # type: ignore[union-attr]
-                      RuntimeWarning, stacklevel=2)
-        return self._denoise(x, tt, cond, n_cond, keep_from, 1)
+        # BLAS one thread per call throughout, the small products too (embeddings, output heads):
+        # OpenBLAS would hand them to its pool, whose thread then spins on the other core for
+        # ~0.1 s, taking it from the share running there.
+        with blas.single_threaded():
+            try:
+                return self._denoise(x, tt, cond, n_cond, keep_from, threads)
+            except S2MError:
+                if not (pool_was_whole and self._pool.broken is not None):  # type: ignore[union-attr]
+                    raise
+            # A worker process died during the call (the OOM killer, a stray signal): nothing of the
+            # call is kept; it runs again in this process, as every later call will.
+            warnings.warn(f"{self._pool.broken}; the model continues in this process only",  # type: ignore[union-attr]
+                          RuntimeWarning, stacklevel=2)
+            return self._denoise(x, tt, cond, n_cond, keep_from, 1)
 
     def _denoise(self, x: np.ndarray, tt: np.ndarray, cond: Optional[Condition], n_cond: int, keep_from: int,
                  threads: Optional[int]) -> np.ndarray:

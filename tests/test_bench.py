@@ -59,6 +59,14 @@ def test_bench_rounds_take_each_sides_best(tmp_path):
         assert res["torch"]["authors"]["live"][steps]["ms_per_step"] == min(torch_rounds)
     assert res["offline"]["2"]["seconds"] == min(rd["offline"]["2"]["seconds"] for rd in res["rounds"])
     assert "each side's best of its rounds" in text
+    # the compared offline runs are side by side in each round, in alternating order
+    for rd, ratio in zip(res["rounds"], res["offline_ratio_per_round"]):
+        assert ratio["2"] == rd["torch"]["authors"]["offline"]["2"]["seconds"] / rd["offline"]["2"]["seconds"]
+    first, second = text.split("round 2 of 2")
+    assert first.index("  offline    2 steps") < first.index("torch, authors' loop, offline")
+    assert second.index("torch, authors' loop, offline") < second.index("  offline    2 steps")
+    assert second.index("  offline    2 steps") < second.index("  live      10 steps")
+    assert "each round's runs side by side" in text
 
 
 def test_bench_refuses_zero_rounds(tmp_path):

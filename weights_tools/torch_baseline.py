@@ -20,7 +20,9 @@ import numpy as np
 
 
 def measure(config: Dict[str, Any], steps_list: List[int], offline_steps: List[int], offline_s: float,
-            threads: int, seed: int = 0) -> Dict[str, Any]:
+            threads: int, seed: int = 0, offline_first: bool = True) -> Dict[str, Any]:
+    """offline_first: the authors' offline loop runs before everything else (else after it), so
+    `s2m bench` can run it right next to its own offline run: this VM's speed drifts over minutes."""
     import torch
 
     from . import torch_reference as ref
@@ -42,21 +44,35 @@ def measure(config: Dict[str, Any], steps_list: List[int], offline_steps: List[i
     frames = int(round(offline_s * 30))
     frames = W + ((frames - W) // (W // 2)) * (W // 2)  # the authors' loop emits F frames only on the hop grid
     raw = rng.standard_normal((frames, 50)).astype(np.float32)
-    # "authors": the insole embedding inside every step, as the authors' forward pass computes it;
-    # "hoisted": embedded once per window (the step-invariant part lifted out, same numbers).
-    for mode, per_step in (("authors", True), ("hoisted", False)):
-        live, offline = {}, {}
+    out.update({mode: {"live": {}, "offline": {}} for mode in ("authors", "hoisted")})
+
+    def live(mode: str, per_step: bool) -> None:
         for steps in steps_list:
             t0 = time.perf_counter()
             ref.sample_window(models, c, steps=steps, seed=seed, condition_per_step=per_step)
             dt = time.perf_counter() - t0
-            live[str(steps)] = {"s_per_window": dt, "ms_per_step": dt / steps * 1e3}
+            out[mode]["live"][str(steps)] = {"s_per_window": dt, "ms_per_step": dt / steps * 1e3}
+
+    def offline(mode: str, per_step: bool) -> None:
         for steps in offline_steps:
             t0 = time.perf_counter()
             ref.reconstruct_sequence(models, raw, steps=steps, seed=seed, condition_per_step=per_step)
             dt = time.perf_counter() - t0
-            offline[str(steps)] = {"frames": frames, "seconds": dt, "motion_s_per_s": frames / 30.0 / dt}
-        out[mode] = {"live": live, "offline": offline}
+            out[mode]["offline"][str(steps)] = {"frames": frames, "seconds": dt, "motion_s_per_s": frames / 30.0 / dt}
+
+    def rest() -> None:
+        live("authors", True)
+        live("hoisted", False)
+        offline("hoisted", False)
+
+    # "authors": the insole embedding inside every step, as the authors' forward pass computes it;
+    # "hoisted": embedded once per window (the step-invariant part lifted out, same numbers).
+    if offline_first:
+        offline("authors", True)
+        rest()
+    else:
+        rest()
+        offline("authors", True)
     return out
 
 
@@ -67,9 +83,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--offline-steps", default="200")
     p.add_argument("--offline-seconds", type=float, default=60.0)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--offline-last", action="store_true", help="run the authors' offline loop last")
     a = p.parse_args(argv)
     res = measure(json.loads(a.config), [int(s) for s in a.steps.split(",") if s],
-                  [int(s) for s in a.offline_steps.split(",") if s], a.offline_seconds, a.threads)
+                  [int(s) for s in a.offline_steps.split(",") if s], a.offline_seconds, a.threads,
+                  offline_first=not a.offline_last)
     print(json.dumps(res))
     return 0
 
