@@ -225,7 +225,8 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
     Windows run in chunks of `batch` denoised together, one batched network call per step
     (default `model.call_windows`: two windows per core, whose matrix products of 600 rows
     amortise BLAS's packing of the weights). With worker processes (the default on Linux) each
-    call's windows are shared between the processes; with parallel="threads" each thread runs
+    call's windows are shared between the processes (and the first window, the only one whose
+    inpainted frames are predicted too, runs alone); with parallel="threads" each thread runs
     whole chunks of two, one step behind the chunk before, and an injected `noise` is then called
     from those threads (each window's draws from one thread, in order).
     """
@@ -236,7 +237,13 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
     c_norm = model.normalizer.normalize_insole(raw)
     windows = np.stack([c_norm[p.start: p.start + W] for p in plans])  # [n_windows, W, 50]
     core = _Sampler(model, steps, sampler, w, _make_noise(model, seed, noise))
-    chunks = [(plans[i: i + batch], windows[i: i + batch]) for i in range(0, len(plans), batch)]
+    starts = list(range(0, len(plans), batch))
+    if model.workers is not None and batch > 1 and len(plans) > 1:
+        # The first window is the only one that needs every frame predicted (the others' last
+        # layer skips their inpainted half): alone, its chunk-mates need not compute those rows.
+        starts = [0, *range(1, len(plans), batch)]
+    ends = starts[1:] + [len(plans)]
+    chunks = [(plans[a:b], windows[a:b]) for a, b in zip(starts, ends)]
     x0s: List[np.ndarray] = [np.empty(0)] * len(chunks)
     crew = model.crew
     if crew is None or len(chunks) == 1:  # one core (or one chunk): the model splits each call
