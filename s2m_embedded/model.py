@@ -2,10 +2,11 @@
 
 Parameters are kept under the authors' checkpoint names (`model_prior/decoder_layers.0.linear1.weight`
 ...). At load time each network is *prepared* once: weights transposed to [in, out], LayerNorm
-gammas and betas folded into the linear layer that follows the norm, the attention scale folded
-into the query projection, the timestep path (`timestep_emb` then every layer's `linear_tmp`)
-tabulated for all T steps. The forward pass below then only does matrix products and a few
-in-place elementwise kernels (kernels.py).
+gammas and betas folded into the linear layer that follows the norm (and the norm's centring:
+the linear's column sums ride in its product, kernels.standardize_folded_), the attention scale
+and log2(e) folded into the query projection (softmax in base 2), the timestep path
+(`timestep_emb` then every layer's `linear_tmp`) tabulated for all T steps. The forward pass
+below then only does matrix products and a few in-place elementwise kernels (kernels.py).
 
 Shapes: B windows, W frames per window, N = 3W pose tokens, d hidden size, H self-attention
 heads, 8 cross-attention heads (one per insole component), dk = d / 8.
@@ -374,8 +375,9 @@ class Model:
             raise S2MError(f"denoise: condition has batch {cond.batch}, x_t rows to condition {n_cond}")
         pool_was_whole = self._pool is not None and self._pool.broken is None
         # BLAS one thread per call throughout, the small products too (embeddings, output heads):
-        # OpenBLAS would hand them to its pool, whose thread then spins on the other core for
-        # ~0.1 s, taking it from the share running there.
+        # OpenBLAS hands those to its pool, whose thread then spins on the other core for its
+        # timeout, taking it from the share running there (its spinning was 2-5 % of a one-process
+        # step profile's samples).
         with blas.single_threaded():
             try:
                 return self._denoise(x, tt, cond, n_cond, keep_from, threads)
