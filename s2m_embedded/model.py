@@ -46,10 +46,11 @@ CONDITION_SLICES = (slice(8, 16), slice(0, 8), slice(16, 22), slice(22, 25),
                     slice(33, 41), slice(25, 33), slice(41, 47), slice(47, 50))
 IMU_FEATURES = np.r_[16:22, 41:47]  # both IMUs: the displacement predictor's input
 POSE_PARTS = ((0, 12, "left_leg"), (12, 24, "right_leg"), (24, 63, "body"))
-# Windows per core in one call shared with worker processes: two give each process's matrix
-# products 600 rows at the authors' size (60 s offline: 10.3 s at 50 steps against 11.2 s with
-# one window per core and 11.3-12.6 s with three or four, measured). Larger calls run in groups.
-WINDOWS_PER_CORE = 2
+# Windows per core in one call shared with worker processes: three give each process's matrix
+# products 900 rows at the authors' size and a sequence a third fewer calls (60 s offline at 50
+# steps, eight interleaved rounds: 9.18-10.28 s against 9.32-11.53 s with two; with the older,
+# slower elementwise kernels two had been best). Larger calls run in groups.
+WINDOWS_PER_CORE = 3
 PARALLEL_MODES = ("processes", "threads")
 
 

@@ -223,8 +223,8 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
     """Reconstruct a whole recorded sequence: insole_raw [F, 50] dataset units -> exactly F poses.
 
     Windows run in chunks of `batch` denoised together, one batched network call per step
-    (default `model.call_windows`: two windows per core, whose matrix products of 600 rows
-    amortise BLAS's packing of the weights). With worker processes (the default on Linux) each
+    (default `model.call_windows`: three windows per core with worker processes, whose matrix
+    products of 900 rows amortise BLAS's packing of the weights). With worker processes (the default on Linux) each
     call's windows are shared between the processes (and the first window, the only one whose
     inpainted frames are predicted too, runs alone); with parallel="threads" each thread runs
     whole chunks of two, one step behind the chunk before, and an injected `noise` is then called

@@ -190,9 +190,10 @@ def test_windows_split_over_processes_equal_one_process(small) -> None:
     one = load_model(small.path, threads=1)
     raw = _raw(small, 113, seed=4)
     ref = reconstruct(one, raw, seed=3)
-    for threads, batch in ((2, 2), (3, 1), (2, 3), (2, 5)):  # 5: more windows than the shared arena holds
+    for threads, batch in ((2, 2), (3, 1), (2, 3), (2, 5), (2, 7)):  # 7: more windows than the shared arena holds
         many = load_model(small.path, threads=threads, parallel="processes")
         assert many.workers is not None and len(many.workers.children) == threads - 1
+        assert batch != 7 or batch > many.call_windows
         got = reconstruct(many, raw, seed=3, batch=batch)
         assert np.abs(got.poses_normalized - ref.poses_normalized).max() < 1e-5, (threads, batch)
         guided = reconstruct(many, raw, seed=3, batch=batch, w=0.5)  # conditioned + unconditioned rows
