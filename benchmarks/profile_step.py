@@ -48,13 +48,13 @@ def main() -> None:
     with blas.single_threaded():
         stages = {
             "LayerNorm (x3)": 3 * best_ms(lambda: _standardize_folded(h)),
-            "self-attn in_proj [300x257]@[257x768]": best_ms(lambda: y @ A["in_wb"]),
+            "self-attn in_proj [300x258]@[258x768]": best_ms(lambda: y @ A["in_wb"]),
             "self-attn softmax(QK^T)V, 4 heads": best_ms(lambda: _attend(q, k, v)),
             "self-attn out_proj": best_ms(lambda: o @ A["out_w"]),
             "cross-attn Q proj": best_ms(lambda: y @ L["q_wb"]),
             "cross-attn softmax(QK^T)V, 8 heads": best_ms(lambda: _attend(qc, cond.keys[0], cond.values[0])),
             "cross-attn out proj": best_ms(lambda: o @ L["o_w"]),
-            "FFN linear1 [300x257]@[257x512]": best_ms(lambda: y @ L["w1b"]),
+            "FFN linear1 [300x258]@[258x512]": best_ms(lambda: y @ L["w1b"]),
             "FFN exact GELU [300x512]": best_ms(lambda: _gelu(u.copy())),
             "FFN linear2": best_ms(lambda: u @ L["w2"]),
         }
