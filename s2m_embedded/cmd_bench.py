@@ -27,27 +27,8 @@ import numpy as np
 from . import bundle
 from .errors import S2MError
 from .model import load_model
+from .random_bundle import AUTHORS_CONFIG, random_bundle
 from .sequence import WindowPlan, _Sampler, reconstruct
-
-AUTHORS_CONFIG = {
-    "input_dim": 50, "input_T": 100, "output_dim": 66, "hidden_dim": 256, "num_layers": 2,
-    "transformer_n_heads": 4, "transformer_d_ff": 512, "diffusion_T": 200, "prediction_mode": "x0",
-    "p_uncond": 0.2, "model_type": "transformer", "normalizer": "default",
-}
-
-
-def random_bundle(path: Path, config: Dict[str, Any], seed: int = 0) -> Path:
-    """A bundle of random weights (speed does not depend on the values)."""
-    rng = np.random.default_rng(seed)
-    arrays = {net: {k: (rng.standard_normal(s) * 0.05).astype(np.float32) for k, s in shapes.items()}
-              for net, shapes in bundle.expected_shapes(config).items()}
-    for net in arrays:
-        for k in arrays[net]:
-            if ".norm" in k and k.endswith("weight"):
-                arrays[net][k] += 1.0
-    norm = {k: ([0.0] * n if "mean" in k else [1.0] * n) for k, n in bundle.NORMALIZER_FIELDS.items()}
-    bundle.write(path, {"config": config, "normalizer": {**norm, "id": 0}, "normalizer_id": 0, "sources": {}}, arrays)
-    return path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
