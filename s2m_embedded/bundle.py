@@ -7,7 +7,11 @@ A bundle is a NumPy `.npz` (a zip of `.npy` arrays, loadable with `allow_pickle=
     "normalizer": {"id": int, "poses_mean": [66], "poses_std": [66], "insoles_mean": [50],
                    "insoles_std": [50], "distances_mean": [21], "distances_std": [21]},
     "normalizer_id": int, "sources": {"model_prior.pth": {"sha256": ..., "bytes": ...}, ...},
-    "converter": "s2m-convert <version>", "parameters": {"model_prior": n, ...}}`
+    "converter": "s2m-convert <version>", "parameters": {"model_prior": n, ...},
+    "defaults": {"steps": int, "sampler": "ddpm" | "ddim"}}`
+  `defaults` (optional) is the sampling the bundle's author recommends: what `s2m replay`, `run`,
+  `demo` and `bench` use unless `--steps` / `--sampler` is given. A bundle without it gets
+  `fallback_steps(T)`: 20 respaced steps, or the whole chain when it is shorter.
 - one float32 array per checkpoint tensor, named `<network>/<authors' key>`, network being the
   checkpoint's file stem (`model_prior`, `model`, `model_trans`). The `normalizer_id` buffers
   live in the manifest, not as arrays.
@@ -19,6 +23,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+from io import BytesIO
 from pathlib import Path
 from typing import Any, Dict, List, Tuple
 
@@ -26,6 +31,7 @@ import numpy as np
 
 from .atomic import atomic_file
 from .errors import S2MError
+from .scheduler import SAMPLERS
 
 FORMAT_NAME = "s2m-bundle"
 FORMAT_VERSION = 1
@@ -45,7 +51,46 @@ REQUIRED_CONFIG = (
     "transformer_d_ff", "diffusion_T",
 )
 
+BUNDLE_SUFFIX = ".npz"  # bundles are named NAME.s2m.npz; .npz is what numpy can open
+FALLBACK_STEPS = 20  # respaced DDPM steps for a bundle that recommends none
+
 Shape = Tuple[int, ...]
+
+
+def check_bundle_name(path: str | Path, what: str = "bundle") -> Path:
+    """Refuse a bundle name that is not .npz (e.g. `-o a.bvh`), before anything is read or written."""
+    path = Path(path)
+    if path.suffix.lower() != BUNDLE_SUFFIX:
+        raise S2MError(f"{what} {path}: a model bundle is named NAME.s2m.npz, not "
+                       f"{path.suffix or '(no extension)'!r}; give a .s2m.npz file")
+    return path
+
+
+def fallback_steps(diffusion_T: int) -> int:
+    """The step count for a bundle without `defaults`: FALLBACK_STEPS, or the whole chain if shorter."""
+    return min(FALLBACK_STEPS, int(diffusion_T))
+
+
+def check_defaults(defaults: Any, diffusion_T: int, where: str) -> Dict[str, Any]:
+    """A manifest's `defaults` as {"steps", "sampler"}, or S2MError naming what is wrong."""
+    if not isinstance(defaults, dict):
+        raise S2MError(f"{where}: manifest defaults must be an object with steps and sampler")
+    steps = defaults.get("steps")
+    if not isinstance(steps, int) or isinstance(steps, bool) or not 1 <= steps <= diffusion_T:
+        raise S2MError(f"{where}: default steps {steps!r}: give 1..{diffusion_T} (the model's diffusion_T)")
+    sampler = defaults.get("sampler", "ddpm")
+    if sampler not in SAMPLERS:
+        raise S2MError(f"{where}: default sampler {sampler!r}: choose one of {', '.join(sorted(SAMPLERS))}")
+    return {"steps": steps, "sampler": sampler}
+
+
+def recommended_sampling(manifest: Dict[str, Any]) -> Tuple[int, str, bool]:
+    """(steps, sampler, from the bundle): the manifest's `defaults`, else the fallback."""
+    T = int(manifest["config"]["diffusion_T"])
+    if "defaults" in manifest:
+        d = check_defaults(manifest["defaults"], T, "bundle")
+        return d["steps"], d["sampler"], True
+    return fallback_steps(T), "ddpm", False
 
 
 def check_config(config: Dict[str, Any], where: str) -> None:
@@ -146,7 +191,9 @@ def shape_problems(network: str, arrays: Dict[str, np.ndarray], expected: Dict[s
 
 def write(path: str | Path, manifest: Dict[str, Any], arrays: Dict[str, Dict[str, np.ndarray]]) -> None:
     """Write a bundle atomically: a crash never leaves a file that looks complete."""
-    path = Path(path)
+    path = check_bundle_name(path)
+    if "defaults" in manifest:
+        check_defaults(manifest["defaults"], int(manifest["config"]["diffusion_T"]), str(path))
     manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, **manifest}
     flat = {f"{net}/{k}": np.ascontiguousarray(v, np.float32) for net, a in arrays.items() for k, v in a.items()}
     flat[MANIFEST_KEY] = np.frombuffer(json.dumps(manifest, sort_keys=True).encode(), np.uint8)
@@ -156,7 +203,7 @@ def write(path: str | Path, manifest: Dict[str, Any], arrays: Dict[str, Dict[str
 
 def read(path: str | Path) -> Tuple[Dict[str, Any], Dict[str, Dict[str, np.ndarray]]]:
     """Read and validate a bundle: (manifest, network -> {key: float32 array})."""
-    path = Path(path)
+    path = check_bundle_name(path)
     try:
         with np.load(path, allow_pickle=False) as npz:
             if MANIFEST_KEY not in npz.files:
@@ -194,4 +241,26 @@ def read(path: str | Path) -> Tuple[Dict[str, Any], Dict[str, Dict[str, np.ndarr
     for k, n in NORMALIZER_FIELDS.items():
         if len(norm.get(k, ())) != n:
             raise S2MError(f"{path}: manifest normalizer {k} must have {n} values")
+    if "defaults" in manifest:
+        check_defaults(manifest["defaults"], int(config["diffusion_T"]), str(path))
     return manifest, arrays
+
+
+def rewrite_manifest(path: str | Path, changes: Dict[str, Any]) -> Dict[str, Any]:
+    """Update manifest keys of an existing bundle in place (atomically), copying every array member
+    of the zip byte for byte: the weights, and so every reconstruction, stay exactly as they were."""
+    path = check_bundle_name(path)
+    manifest, _ = read(path)  # validates the bundle as it is
+    manifest = {**manifest, **changes}
+    if "defaults" in manifest:
+        check_defaults(manifest["defaults"], int(manifest["config"]["diffusion_T"]), str(path))
+    buf = BytesIO()
+    np.save(buf, np.frombuffer(json.dumps(manifest, sort_keys=True).encode(), np.uint8), allow_pickle=False)
+    with zipfile.ZipFile(path) as zin, atomic_file(path, "wb", what="bundle") as f:
+        with zipfile.ZipFile(f, "w") as zout:
+            for info in zin.infolist():
+                if info.filename == MANIFEST_KEY + ".npy":
+                    zout.writestr(info, buf.getvalue())
+                else:
+                    zout.writestr(info, zin.read(info))
+    return manifest

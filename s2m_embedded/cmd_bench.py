@@ -26,22 +26,43 @@ import numpy as np
 
 from . import bundle
 from .errors import S2MError
+from .kernels import available_cores, check_threads
 from .model import load_model
 from .random_bundle import AUTHORS_CONFIG, random_bundle
 from .sequence import WindowPlan, _Sampler, reconstruct
 
 
+AUTHORS_STEPS = "200,50,20,10"  # the README's speed table: the authors' T and the respaced counts
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", help="bundle to time (default: random weights at the authors' config)")
-    p.add_argument("--steps", default="200,50,20,10", help="step counts, comma separated")
-    p.add_argument("--offline-seconds", type=float, default=60.0, help="length of the offline sequence")
-    p.add_argument("--offline-steps", default=None, help="step counts for offline runs (default: --steps)")
-    p.add_argument("--torch-offline-steps", default="200", help="step counts of the torch offline loop")
-    p.add_argument("--no-torch", action="store_true", help="skip the PyTorch baseline")
+    p.add_argument("--model", metavar="BUNDLE",
+                   help="bundle to time (default: random weights at the authors' config, d 256, W 100, T 200)")
+    p.add_argument("--steps", default=None, metavar="N[,N...]",
+                   help=f"step counts, comma separated (default: {AUTHORS_STEPS} at the authors' config; "
+                   "with --model, the steps that bundle recommends)")
+    p.add_argument("--offline-seconds", type=float, default=60.0, metavar="S",
+                   help="length of the offline sequence (default 60)")
+    p.add_argument("--offline-steps", default=None, metavar="N[,N...]",
+                   help="step counts for offline runs (default: --steps)")
+    p.add_argument("--torch-offline-steps", default="200", metavar="N[,N...]",
+                   help="step counts of the torch offline loop (default 200)")
+    p.add_argument("--no-torch", action="store_true", help="skip the PyTorch baseline (default: run it when "
+                   "torch is installed)")
     p.add_argument("--threads", type=int, default=None, help="threads (default: all cores)")
     p.add_argument("--rounds", type=int, default=1,
-                   help="repeat numpy and torch in turn this many times; each figure is its best round")
-    p.add_argument("--json", help="also write the figures to this JSON file")
+                   help="repeat numpy and torch in turn this many times; each figure is its best round (default 1)")
+    p.add_argument("--json", metavar="FILE", help="also write the figures to this JSON file (default: none)")
+
+
+def _step_list(text: str, option: str) -> List[int]:
+    try:
+        steps = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise S2MError(f"{option} {text!r}: give step counts as integers, comma separated (e.g. 200,20)") from None
+    if not steps or min(steps) < 1:
+        raise S2MError(f"{option} {text!r}: give step counts of at least 1, comma separated")
+    return steps
 
 
 def _time_window(model, steps: int, c: np.ndarray, repeats: int) -> Tuple[float, float]:
@@ -78,12 +99,17 @@ def _noise(model):
 def run(args: argparse.Namespace) -> int:
     if args.rounds < 1:
         raise S2MError(f"--rounds {args.rounds}: give at least 1")
-    steps_list = [int(s) for s in args.steps.split(",") if s]
-    offline_steps = [int(s) for s in (args.offline_steps or args.steps).split(",") if s]
-    threads = args.threads or os.cpu_count() or 1
+    threads = check_threads(args.threads) if args.threads is not None else available_cores()
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(args.model) if args.model else random_bundle(Path(tmp) / "bench.s2m.npz", AUTHORS_CONFIG)
         model = load_model(path, threads=threads)
+    if args.steps is None:
+        args.steps = str(model.default_steps) if args.model else AUTHORS_STEPS
+    steps_list = _step_list(args.steps, "--steps")
+    offline_steps = _step_list(args.offline_steps, "--offline-steps") if args.offline_steps else steps_list
+    T = model.diffusion_steps
+    if max(steps_list + offline_steps) > T:
+        raise S2MError(f"--steps {args.steps}: this model's chain has {T} steps; give 1..{T}")
     cfg = model.config
     W, hop_s = model.window, model.window / 2 / 30.0
     rng = np.random.default_rng(0)

@@ -15,15 +15,16 @@ import sys
 from typing import TextIO
 
 from .demo import DEFAULT_SECONDS, DEFAULT_SEED, DEFAULT_STEPS, DemoResult, run_demo, segment_summary
+from .kernels import check_threads
 from .metrics import format_metrics
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--out", default="s2m-demo", metavar="DIR",
                         help="directory for demo.bvh, truth.bvh and demo.npz (default: ./s2m-demo)")
-    parser.add_argument("--steps", type=int, default=DEFAULT_STEPS,
-                        help=f"respaced DDPM steps per window, 1..diffusion_T (default {DEFAULT_STEPS}; "
-                             "diffusion_T, 1000 for the demo model, is the full chain)")
+    parser.add_argument("--steps", type=int, default=None, metavar="N",
+                        help="respaced DDPM steps per window, 1..diffusion_T (default: the bundle's recommended "
+                             f"steps, {DEFAULT_STEPS} for the demo model; diffusion_T, 1000 for it, is the full chain)")
     parser.add_argument("--seconds", type=float, default=DEFAULT_SECONDS,
                         help=f"length of the synthetic walk (default {DEFAULT_SECONDS:g} s)")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED,
@@ -51,6 +52,8 @@ def report(result: DemoResult, out: TextIO) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.threads is not None:
+        check_threads(args.threads)
     result = run_demo(args.out, steps=args.steps, seconds=args.seconds, seed=args.seed, model_path=args.model,
                       threads=args.threads)
     report(result, sys.stdout)

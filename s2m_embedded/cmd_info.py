@@ -20,6 +20,7 @@ def run(args: argparse.Namespace) -> int:
     data = path.read_bytes()
     cfg = manifest["config"]
     counts = {net: int(sum(v.size for v in a.values())) for net, a in arrays.items()}
+    steps, sampler, recorded = bundle.recommended_sampling(manifest)
     summary = {
         "bundle": str(path),
         "format": f"{manifest['format']} v{manifest['version']}",
@@ -28,6 +29,7 @@ def run(args: argparse.Namespace) -> int:
         "normalizer_id": manifest["normalizer_id"],
         "converter": manifest.get("converter"),
         "parameters": counts,
+        "defaults": {"steps": steps, "sampler": sampler, "recorded_in_bundle": recorded},
         "config": {k: cfg[k] for k in bundle.REQUIRED_CONFIG + ("prediction_mode", "p_uncond", "name")
                    if k in cfg},
         "sources": manifest.get("sources", {}),
@@ -39,6 +41,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"  sha256         {summary['sha256']}")
     print(f"  normalizer id  {summary['normalizer_id']}")
     print(f"  converter      {summary['converter']}")
+    where = "recorded in the bundle" if recorded else \
+        f"none recorded: the runtime's fallback, {bundle.FALLBACK_STEPS} or the whole chain if shorter"
+    print(f"  default steps  {steps} {sampler} ({where}; what replay, run, demo and bench use "
+          "unless --steps is given)")
     for k, v in summary["config"].items():
         print(f"  {k:<20} {v}")
     for net, n in counts.items():

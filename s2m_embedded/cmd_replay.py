@@ -34,6 +34,7 @@ from firmware_bridge.opengo import read_opengo
 
 from . import __version__
 from .errors import S2MError
+from .kernels import check_threads
 from .metrics import compute_metrics, format_metrics
 from .model import Model, load_model
 from .outputs import check_outputs, write_outputs
@@ -79,9 +80,10 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", metavar="BUNDLE", help="model bundle (.s2m.npz from s2m-convert); "
                         "default: the bundled demo model")
     parser.add_argument("--steps", type=int, metavar="N",
-                        help="sampler steps (default: the model's full chain, diffusion_T)")
+                        help="sampler steps per window, 1..diffusion_T (default: the steps the bundle recommends, "
+                        "`s2m info` shows them: 20 for the demo model; a --record file's own steps)")
     parser.add_argument("--sampler", choices=sorted(SAMPLERS),
-                        help="ddpm (the authors', ancestral) or ddim (deterministic); default ddpm")
+                        help="ddpm (the authors', ancestral) or ddim (deterministic); default: the bundle's, ddpm")
     parser.add_argument("--w", type=float, metavar="W",
                         help="guidance weight (default 1; below 1 also runs the unconditioned pass)")
     parser.add_argument("--seed", type=int, help="noise seed (default 0)")
@@ -100,12 +102,13 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
                         "0 = pure gyro integration as in the paper; a --record file's own gain by default)")
 
 
-def resolve_sampling(args: argparse.Namespace, header: Optional[Dict[str, str]] = None) -> None:
+def resolve_sampling(args: argparse.Namespace, model: Model, header: Optional[Dict[str, str]] = None) -> None:
     """Fill --sampler/--w/--seed/--steps left unset: from a session's header (so a replay repeats the
-    live run), else the defaults (ddpm, 1, 0, the full chain)."""
+    live run), else the model bundle's recommended steps and sampler (bundle.recommended_sampling),
+    guidance 1 and seed 0."""
     header = header or {}
-    defaults = {"sampler": ("Sampler", str, "ddpm"), "w": ("Guidance", float, 1.0), "seed": ("Seed", int, 0),
-                "steps": ("Steps", int, None)}
+    defaults = {"sampler": ("Sampler", str, model.default_sampler), "w": ("Guidance", float, 1.0),
+                "seed": ("Seed", int, 0), "steps": ("Steps", int, model.default_steps)}
     for name, (key, kind, default) in defaults.items():
         if getattr(args, name) is not None:
             continue
@@ -118,6 +121,7 @@ def resolve_sampling(args: argparse.Namespace, header: Optional[Dict[str, str]] 
         setattr(args, name, value)
     if args.sampler not in SAMPLERS:
         raise S2MError(f"sampler {args.sampler!r}: choose one of {', '.join(sorted(SAMPLERS))}")
+    check_sampling_args(args, model)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -301,6 +305,8 @@ def _config(args: argparse.Namespace, model: Model, model_file: Path, data: Repl
 def run(args: argparse.Namespace) -> int:
     err = sys.stderr
     outputs = check_outputs(args.output)
+    if args.threads is not None:
+        check_threads(args.threads)
     if args.ring is not None and not 2 <= args.ring_capacity:
         raise S2MError(f"--ring-capacity {args.ring_capacity}: give at least 2")
     if args.skeleton is not None and not Path(args.skeleton).is_file():
@@ -311,10 +317,9 @@ def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.pace) and args.pace >= 0):
         raise S2MError(f"--pace {args.pace}: give a number >= 0 (times real time; 0 = as fast as possible)")
     data = load_input(path, args.gain)
-    resolve_sampling(args, data.header)
     model_file = model_path(args.model, data.header.get("Model"))
     model = load_model(model_file, threads=args.threads)
-    check_sampling_args(args, model)
+    resolve_sampling(args, model, data.header)
     F, W = len(data.frames), model.window
     for note in data.notes:
         print(f"s2m replay: {path}: {note}", file=err)

@@ -63,8 +63,9 @@ from firmware_bridge.imu_frame import DEFAULT_GAIN
 from firmware_bridge.samples import SIDES, Sample
 
 from . import __version__
-from .cmd_replay import add_model_arguments, check_sampling_args, model_path, resolve_sampling
+from .cmd_replay import add_model_arguments, model_path, resolve_sampling
 from .errors import S2MError
+from .kernels import check_threads
 from .model import Model, load_model
 from .outputs import FLAG_STEPS_CHANGED, StreamingOutputs, check_outputs
 from .ring import PoseWriter
@@ -468,6 +469,8 @@ def _check_args(args: argparse.Namespace) -> None:
         value = getattr(args, name)
         if value is not None and not (math.isfinite(value) and value > 0):
             raise S2MError(f"--{name.replace('_', '-')} {value}: give a positive number of seconds")
+    if args.threads is not None:
+        check_threads(args.threads)
     if args.min_steps < 1:
         raise S2MError(f"--min-steps {args.min_steps}: give at least 1")
     if args.ring is not None and args.ring_capacity < 2:
@@ -497,14 +500,13 @@ def run(args: argparse.Namespace) -> int:
     from firmware_bridge.serial_source import SerialSource  # pyserial: only `s2m run` needs it
 
     _check_args(args)
-    resolve_sampling(args)
     outputs_paths = check_outputs(args.output)
     _check_port(args.port, args.wait_for_port)
     if args.port_right:
         _check_port(args.port_right, args.wait_for_port)
     model_file = model_path(args.model)
     model = load_model(model_file, threads=args.threads)
-    check_sampling_args(args, model)
+    resolve_sampling(args, model)
     gain = DEFAULT_GAIN if args.gain is None else args.gain
     clock = args.clock or ("host" if args.port_right else "device")
     printer = Printer(sys.stderr)

@@ -30,7 +30,9 @@ from .outputs import npz_arrays
 from .sequence import Motion, reconstruct
 
 DEMO_BUNDLE = "demo.s2m.npz"
-DEFAULT_STEPS = 20  # respaced DDPM steps: as accurate as 200 (TRAINING.md) and 10x faster
+# The steps the README's quality table was measured at (as accurate as 200, TRAINING.md, and 10x
+# faster); train_demo records them as the demo bundle's `defaults`, which the commands then use.
+DEFAULT_STEPS = 20
 DEFAULT_SECONDS = 30.0
 DEFAULT_SEED = 1
 SEED_LIMIT = 2**32  # larger integers could spell a training seed's words (synthetic.dataset_seed)
@@ -110,9 +112,12 @@ class DemoResult:
     files: List[Path] = field(default_factory=list)
 
 
-def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: int = DEFAULT_STEPS, seed: int = 0,
-             sampler: str = "ddpm") -> DemoResult:
-    """Reconstruct `clip` from its insole readings and score it against its ground truth."""
+def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: Optional[int] = None, seed: int = 0,
+             sampler: Optional[str] = None) -> DemoResult:
+    """Reconstruct `clip` from its insole readings and score it against its ground truth (steps and
+    sampler: the bundle's recommended ones unless given)."""
+    steps = model.default_steps if steps is None else steps
+    sampler = model.default_sampler if sampler is None else sampler
     if not 1 <= steps <= model.diffusion_steps:  # the sequence loop reads 0 / None as the full chain
         raise S2MError(f"--steps {steps}: use 1..{model.diffusion_steps} respaced steps "
                        f"({model.diffusion_steps} is the authors' full chain)")
@@ -159,7 +164,7 @@ def segment_summary(clip: synthetic.SyntheticClip) -> str:
     return ", ".join(parts)
 
 
-def run_demo(out_dir: PathLike = "s2m-demo", *, steps: int = DEFAULT_STEPS, seconds: float = DEFAULT_SECONDS,
+def run_demo(out_dir: PathLike = "s2m-demo", *, steps: Optional[int] = None, seconds: float = DEFAULT_SECONDS,
              seed: int = DEFAULT_SEED, model_path: Optional[PathLike] = None,
              threads: Optional[int] = None) -> DemoResult:
     """The whole demo: held-out walk -> reconstruction -> files in out_dir -> metrics."""

@@ -12,6 +12,8 @@ import os
 
 import numpy as np
 
+from .errors import S2MError
+
 LN_EPS = 1e-5  # torch.nn.LayerNorm default, used by every norm of the authors' networks
 # The exponentials are powers of two: NumPy's float32 exp2 takes half the time of its exp
 # (measured: 96 against 184 us for 360,000 values), and the base change is free where the
@@ -156,12 +158,31 @@ def dot_bound(q: np.ndarray, k: np.ndarray) -> float:
     return float(np.sqrt(qq) * np.sqrt(kk))
 
 
-def default_threads() -> int:
-    """Threads for the runtime: $S2M_THREADS, else the cores this process may use."""
-    env = os.environ.get("S2M_THREADS")
-    if env:
-        return max(1, int(env))
+def available_cores() -> int:
+    """The cores this process may use (its affinity mask on Linux)."""
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         return os.cpu_count() or 1
+
+
+def default_threads() -> int:
+    """Threads for the runtime: $S2M_THREADS, else the cores this process may use."""
+    env = os.environ.get("S2M_THREADS")
+    if env:
+        return check_threads(env, "S2M_THREADS")
+    return available_cores()
+
+
+def check_threads(value: object, option: str = "--threads") -> int:
+    """A thread count a command line gave: 1..available_cores(), else S2MError. More threads than
+    cores only take turns on them (each step waits for the slowest share), so they are refused."""
+    cores = available_cores()
+    try:
+        n = int(str(value))
+    except ValueError:
+        n = 0
+    if not 1 <= n <= cores:
+        raise S2MError(f"{option} {value}: this process may use {cores} core{'s' * (cores != 1)}; "
+                       f"give 1..{cores} (default: all of them)")
+    return n

@@ -325,6 +325,15 @@ class Model:
     def diffusion_steps(self) -> int:
         return int(self.config["diffusion_T"])
 
+    @property
+    def default_steps(self) -> int:
+        """The sampler steps the bundle recommends (its manifest's `defaults`, else bundle.fallback_steps)."""
+        return bundle.recommended_sampling(self.manifest)[0]
+
+    @property
+    def default_sampler(self) -> str:
+        return bundle.recommended_sampling(self.manifest)[1]
+
     def parameter_counts(self) -> Dict[str, int]:
         return {net: int(sum(v.size for v in a.values())) for net, a in self.params.items()}
 

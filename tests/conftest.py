@@ -30,14 +30,24 @@ def require_torch():
     return torch
 
 
+GET_SHARED = ("the project's shared data folder (recordings, skeletons, fixtures) goes beside the checkout "
+              "as ../shared")
+
+
 def shared_path(*parts: str) -> Path:
-    """A path under ../shared (fixtures come from $S2M_FIXTURES when set), or skip/fail."""
+    """A path under ../shared (fixtures come from $S2M_FIXTURES when set, the rest from $S2M_SHARED),
+    or skip/fail with a reason naming the variable that would find it."""
     if parts and parts[0] == "fixtures" and os.environ.get("S2M_FIXTURES"):
         p = Path(os.environ["S2M_FIXTURES"]).joinpath(*parts[1:])
+        where = "$S2M_FIXTURES"
+    elif parts and parts[0] == "fixtures":
+        p = SHARED.joinpath(*parts)
+        where = "$S2M_FIXTURES=/path/to/shared/fixtures (or $S2M_SHARED)"
     else:
         p = SHARED.joinpath(*parts)
+        where = "$S2M_SHARED=/path/to/shared"
     if not p.exists():
-        _missing(f"{p} not found: tests read shared data from ../shared (or $S2M_FIXTURES)")
+        _missing(f"{p} not found: {GET_SHARED}, or set {where}")
     return p
 
 

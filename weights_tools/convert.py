@@ -17,6 +17,7 @@ import numpy as np
 
 from s2m_embedded import bundle
 from s2m_embedded.errors import S2MError
+from s2m_embedded.scheduler import SAMPLERS
 
 from . import torch_zip
 from .errors import WeightsError
@@ -81,12 +82,27 @@ def _read_normalizer(path: Path) -> Dict[str, Any]:
     return out
 
 
-def convert(model_dir: str | Path, output: str | Path, normalizer: str | Path | None = None) -> Dict[str, Any]:
-    """Convert; returns the manifest written. Raises WeightsError with every problem found."""
+def convert(model_dir: str | Path, output: str | Path, normalizer: str | Path | None = None,
+            default_steps: Optional[int] = None, default_sampler: str = "ddpm") -> Dict[str, Any]:
+    """Convert; returns the manifest written. Raises WeightsError with every problem found.
+
+    `default_steps`/`default_sampler` go into the manifest's `defaults`: the sampling the runtime's
+    commands use unless told otherwise (give the step count the model's quality was measured at)."""
+    try:
+        bundle.check_bundle_name(output, "-o")
+    except S2MError as e:
+        raise WeightsError(str(e)) from None
     model_dir = Path(model_dir)
     if not model_dir.is_dir():
         raise WeightsError(f"{model_dir}: not a directory; give the authors' model directory")
     config = read_config(model_dir)
+    defaults = None
+    if default_steps is not None:
+        try:
+            defaults = bundle.check_defaults({"steps": default_steps, "sampler": default_sampler},
+                                             int(config["diffusion_T"]), "--default-steps")
+        except S2MError as e:
+            raise WeightsError(str(e)) from None
     if normalizer is None:
         name = config.get("normalizer", "default")
         normalizer = model_dir / f"normalizer_{name}.pth"
@@ -139,6 +155,8 @@ def convert(model_dir: str | Path, output: str | Path, normalizer: str | Path | 
         "converter": f"s2m-convert {CONVERTER_VERSION}",
         "parameters": {net: int(sum(v.size for v in arrays[net].values())) for net in bundle.NETWORKS},
     }
+    if defaults is not None:
+        manifest["defaults"] = defaults
     bundle.write(output, manifest, arrays)
     return manifest
 
@@ -148,10 +166,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("model_dir", help="the authors' model directory (copy_config.json and the .pth files)")
     parser.add_argument("-o", "--output", required=True, help="bundle to write, e.g. model.s2m.npz")
     parser.add_argument("--normalizer", help="normalizer .pth (default: MODEL_DIR/normalizer_<name>.pth)")
+    parser.add_argument("--default-steps", type=int, metavar="N",
+                        help="sampler steps the runtime uses unless --steps is given (recorded in the bundle; "
+                        f"default: none recorded, the runtime then uses {bundle.FALLBACK_STEPS} or the whole "
+                        "chain if shorter)")
+    parser.add_argument("--default-sampler", choices=sorted(SAMPLERS), default="ddpm",
+                        help="sampler recorded with --default-steps (default ddpm)")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     args = parser.parse_args(argv)
+    if args.default_sampler != "ddpm" and args.default_steps is None:
+        print("s2m-convert: error: --default-sampler needs --default-steps N", file=sys.stderr)
+        return 2
     try:
-        manifest = convert(args.model_dir, args.output, args.normalizer)
+        manifest = convert(args.model_dir, args.output, args.normalizer, args.default_steps, args.default_sampler)
     except (WeightsError, S2MError, OSError) as e:
         if args.debug:
             raise
@@ -159,7 +186,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"s2m-convert: error: {msg}", file=sys.stderr)
         return 2
     total = sum(manifest["parameters"].values())
-    print(f"wrote {args.output}: {total} parameters, normalizer id {manifest['normalizer_id']}")
+    rec = manifest.get("defaults")
+    note = f", default {rec['steps']} {rec['sampler']} steps" if rec else ""
+    print(f"wrote {args.output}: {total} parameters, normalizer id {manifest['normalizer_id']}{note}")
     return 0
 
 

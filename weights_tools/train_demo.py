@@ -42,6 +42,7 @@ import numpy as np
 import torch
 
 from firmware_bridge import synthetic
+from s2m_embedded.demo import DEFAULT_STEPS as DEMO_STEPS
 from weights_tools.convert import convert
 from weights_tools.errors import WeightsError
 from weights_tools.random_model import model_config, save_normalizer
@@ -366,7 +367,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         summary = train(args, log)
         print(json.dumps({k: summary[k] for k in ("steps", "train_minutes", "final")}), file=log, flush=True)
-        manifest = convert(args.out, args.bundle) if args.bundle else None
+        manifest = convert(args.out, args.bundle, default_steps=DEMO_STEPS) if args.bundle else None
     except WeightsError as e:
         print(f"train_demo: error: {e}", file=sys.stderr)
         return 2

@@ -31,6 +31,7 @@ import numpy as np
 
 from s2m_embedded import bundle as bundle_format
 from s2m_embedded import load_model
+from s2m_embedded.kernels import check_threads
 from s2m_embedded.model import Model
 from s2m_embedded.noise import RecordedNoise
 from s2m_embedded.sequence import reconstruct
@@ -415,8 +416,8 @@ def run(args: argparse.Namespace) -> int:
         raise WeightsError(f"--windows {args.windows}: must be 0 (whole recording) or more")
     if args.windows == 0 and args.insole is None:
         raise WeightsError("--windows 0 means the whole recording: give one with --insole")
-    if args.threads is not None and args.threads < 1:
-        raise WeightsError(f"--threads {args.threads}: must be 1 or more")
+    if args.threads is not None:
+        check_threads(args.threads)
     for name in ("tol_network", "tol_mm"):
         if not getattr(args, name) >= 0:
             raise WeightsError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be a number >= 0")
