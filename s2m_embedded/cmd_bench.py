@@ -31,7 +31,6 @@ from .model import load_model
 from .random_bundle import AUTHORS_CONFIG, random_bundle
 from .sequence import WindowPlan, _Sampler, reconstruct
 
-
 AUTHORS_STEPS = "200,50,20,10"  # the README's speed table: the authors' T and the respaced counts
 
 

@@ -13,9 +13,9 @@ import pytest
 from conftest import REPO, require_torch
 
 from s2m_embedded import S2MError, bundle, load_model
-from s2m_embedded.cmd_bench import random_bundle
 from s2m_embedded.demo import DEFAULT_STEPS, default_model_path
 from s2m_embedded.kernels import available_cores
+from s2m_embedded.random_bundle import random_bundle
 
 TINY = {"input_dim": 50, "input_T": 20, "output_dim": 66, "hidden_dim": 32, "num_layers": 1,
         "transformer_n_heads": 2, "transformer_d_ff": 48, "diffusion_T": 40, "prediction_mode": "x0",
