@@ -17,11 +17,11 @@ import os
 from pathlib import Path
 from typing import Dict, Optional
 
-from firmware_bridge.gait_report import GaitReport, InsoleSeries, analyse, series_from_recording, series_from_samples
+from firmware_bridge.gait_report import GaitReport, InsoleSeries, analyse, series_from_recording
 from firmware_bridge.opengo import read_opengo
 
 from .errors import S2MError
-from .session_file import FORMAT_KEY, read_session
+from .session_file import FORMAT_KEY, read_session_table
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -41,7 +41,7 @@ def load_series(path: Path) -> Dict[str, InsoleSeries]:
     if not path.is_file():
         raise S2MError(f"{path}: no such recording")
     if _is_session_file(path):
-        return series_from_samples(read_session(path).samples)
+        return series_from_recording(read_session_table(path)[0])
     return series_from_recording(read_opengo(path, fill="keep", trim=False))
 
 

@@ -239,8 +239,8 @@ def recording_samples(recording: Recording) -> List[Sample]:
     return out
 
 
-def read_session(path: Union[str, Path]) -> SessionRecording:
-    """Read a session recording (complete, or the `.partial` of a session that was killed)."""
+def read_session_table(path: Union[str, Path]) -> Tuple[Recording, bool]:
+    """A session recording as a device-rate table (no Sample objects), and whether it is complete."""
     path = Path(path)
     if not path.is_file():
         raise S2MError(f"{path}: no such recording")
@@ -252,7 +252,13 @@ def read_session(path: Union[str, Path]) -> SessionRecording:
     if version != str(FORMAT_VERSION):
         raise S2MError(f"{path}: session format version {version}, this runtime reads {FORMAT_VERSION}: "
                        "replay it with the s2m version that recorded it")
-    return SessionRecording(path, recording.meta, recording_samples(recording), complete=has_end)
+    return recording, has_end
+
+
+def read_session(path: Union[str, Path]) -> SessionRecording:
+    """Read a session recording (complete, or the `.partial` of a session that was killed)."""
+    recording, complete = read_session_table(path)
+    return SessionRecording(Path(path), recording.meta, recording_samples(recording), complete=complete)
 
 
 # ---- samples -> model frames -------------------------------------------------------------------
