@@ -5,7 +5,7 @@ import sys
 
 from conftest import require_torch
 
-from s2m_embedded.cmd_bench import random_bundle
+from s2m_embedded.random_bundle import random_bundle
 
 SMALL = {"input_dim": 50, "input_T": 20, "output_dim": 66, "hidden_dim": 32, "num_layers": 1,
          "transformer_n_heads": 2, "transformer_d_ff": 64, "diffusion_T": 10, "prediction_mode": "x0",

@@ -62,7 +62,7 @@ def test_a_models_threads_end_with_it(tmp_path):
     from test_bench import SMALL
 
     from s2m_embedded import load_model
-    from s2m_embedded.cmd_bench import random_bundle
+    from s2m_embedded.random_bundle import random_bundle
 
     def crew_threads():
         return sum(t.name == "s2m-crew" and t.is_alive() for t in threading.enumerate())

@@ -9,6 +9,7 @@ from conftest import require_torch
 
 from s2m_embedded import S2MError, load_model
 from s2m_embedded.noise import RecordedNoise, SeededNoise
+from s2m_embedded.random_bundle import model_config, random_bundle
 from s2m_embedded.scheduler import DDIM, DDPM, alpha_bar_table, linspace_f32, respaced_timesteps
 from s2m_embedded.sequence import Motion, Reconstructor, plan_windows, reconstruct
 from weights_tools.convert import convert
@@ -29,14 +30,12 @@ def official_dir() -> Path:  # module-scoped twin of conftest's fixture
 
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
-    """A small random model (W 20, T 12) for frame-count and streaming tests."""
-    require_torch()
-    from weights_tools.random_model import make_model_dir
-    root = tmp_path_factory.mktemp("small")
-    d = make_model_dir(root / "m", hidden_dim=32, num_layers=1, transformer_n_heads=2, transformer_d_ff=48,
-                       input_T=20, diffusion_T=12, seed=5)
-    convert(d, root / "m.s2m.npz")
-    return load_model(root / "m.s2m.npz")
+    """A small random model (W 20, T 12) for frame-count and streaming tests (no torch needed)."""
+    config = model_config(hidden_dim=32, num_layers=1, transformer_n_heads=2, transformer_d_ff=48, input_T=20,
+                          diffusion_T=12)
+    path = random_bundle(tmp_path_factory.mktemp("small") / "m.s2m.npz", config, seed=5, scale=0.1,
+                         random_normalizer=True)
+    return load_model(path)
 
 
 def _raw(model, frames: int, seed: int = 0) -> np.ndarray:

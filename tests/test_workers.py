@@ -13,7 +13,7 @@ import pytest
 from test_bench import SMALL
 
 from s2m_embedded import S2MError, load_model
-from s2m_embedded.cmd_bench import random_bundle
+from s2m_embedded.random_bundle import random_bundle
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="worker processes need os.fork")
 
