@@ -137,8 +137,8 @@ def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: Optional[int
 def write_files(result: DemoResult, out_dir: PathLike, model: Model) -> List[Path]:
     """demo.bvh (reconstruction), truth.bvh (synthetic ground truth), demo.npz (outputs.py layout +
     `joints`, the ground truth, so `s2m replay DIR/demo.npz` scores it again)."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_out_dir(out_dir)
+    out.mkdir(exist_ok=True)
     motion, clip = result.motion, result.clip
     paths = [out / name for name in FILES]
     write_bvh(paths[0], motion.global_joints, fps=motion.fps)
@@ -150,6 +150,18 @@ def write_files(result: DemoResult, out_dir: PathLike, model: Model) -> List[Pat
         np.savez(f, **arrays)
     result.files = paths
     return paths
+
+
+def check_out_dir(out_dir: PathLike) -> Path:
+    """The demo's folder: made if missing, but inside a folder that exists, as `s2m replay -o` wants
+    its files' folder to exist (outputs.check_outputs); a typo never makes a tree of folders."""
+    out = Path(out_dir)
+    parent = out.parent if str(out.parent) else Path(".")
+    if out.exists() and not out.is_dir():
+        raise S2MError(f"-o {out}: is a file; give a folder for {', '.join(FILES)}")
+    if not parent.is_dir():
+        raise S2MError(f"-o {out}: folder {parent} does not exist; create it first")
+    return out
 
 
 def segment_summary(clip: synthetic.SyntheticClip) -> str:
@@ -168,6 +180,7 @@ def run_demo(out_dir: PathLike = "s2m-demo", *, steps: Optional[int] = None, sec
              seed: int = DEFAULT_SEED, model_path: Optional[PathLike] = None,
              threads: Optional[int] = None) -> DemoResult:
     """The whole demo: held-out walk -> reconstruction -> files in out_dir -> metrics."""
+    check_out_dir(out_dir)  # before the work, not after it
     model = load_model(model_path, threads=threads) if model_path else load_default_model(threads)
     clip = held_out_clip(seconds, seed, demo_segments(seconds), window=model.window)
     result = evaluate(model, clip, steps=steps, seed=seed)

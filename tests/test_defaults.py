@@ -167,3 +167,13 @@ def test_threads_outside_the_cores_available_are_refused(tiny: Path, walk: Path,
     env_proc = subprocess.run([sys.executable, "-m", "s2m_embedded.cli", "replay", str(walk), "--model", str(tiny)],
                               capture_output=True, text=True, timeout=120, env={**os.environ, "S2M_THREADS": threads})
     one_line_refusal(env_proc, f"S2M_THREADS {threads}")
+
+
+def test_demo_and_replay_treat_a_missing_folder_alike(tiny: Path, walk: Path, tmp_path: Path) -> None:
+    missing = tmp_path / "no" / "such"
+    one_line_refusal(s2m("demo", "-o", missing / "dir"), f"folder {missing} does not exist; create it first")
+    one_line_refusal(s2m("replay", walk, "--model", tiny, "-o", missing / "a.npz"),
+                     f"folder {missing} does not exist; create it first")
+    assert not (tmp_path / "no").exists()
+    (tmp_path / "file").write_text("x")
+    one_line_refusal(s2m("demo", "-o", tmp_path / "file"), "is a file")

@@ -101,7 +101,8 @@ def test_random_models_of_other_sizes_pass(sizes: Dict[str, int], steps: Optiona
 
     model_dir = make_model_dir(tmp_path / "model", seed=11, **sizes)
     convert(model_dir, tmp_path / "m.s2m.npz")
-    # an .npz recording with room for 3 windows and 7 frames more; --windows 0 takes all 3
+    # an .npz recording with room for 3 windows and 7 frames more; --windows 0 checks every frame:
+    # 3 windows from the start, and 3 windows ending at the last frame
     W = sizes["input_T"]
     rng = np.random.default_rng(5)
     norm = load_normalizer(model_dir / "normalizer_default.pth")
@@ -112,12 +113,16 @@ def test_random_models_of_other_sizes_pass(sizes: Dict[str, int], steps: Optiona
                          "--seed", "4", *step_args)
     assert report["passed"], failed_stages(report)
     assert report["steps"] == (steps or sizes["diffusion_T"])  # the model's own T by default
-    sequence = report["checks"][-1]
-    assert sequence["stage"] == (f"sequence global joints, mm ({2 * W} frames, 3 windows x "
-                                 f"{report['steps']} steps)")
-    assert sequence["tolerance"] == 0.1 and sequence["max_abs"] <= 0.1
+    F = 2 * W + 7
+    head, tail = report["checks"][-2:]
+    assert head["stage"] == (f"sequence global joints, mm ({2 * W} frames 0..{2 * W - 1} of {F}, 3 windows x "
+                             f"{report['steps']} steps)")
+    assert tail["stage"] == (f"sequence global joints, mm ({2 * W} frames 7..{F - 1} of {F}, 3 windows x "
+                             f"{report['steps']} steps)")
+    for sequence in (head, tail):
+        assert sequence["tolerance"] == 0.1 and sequence["max_abs"] <= 0.1
     numeric = [c for c in report["checks"] if c["max_abs"] is not None and c["stage"] != "normalizer statistics"]
-    assert len(numeric) == 2 * 10 + 1
+    assert len(numeric) == 2 * 10 + 2
     assert all(0 < c["max_abs"] <= c["tolerance"] == 5e-5 for c in numeric if "sequence" not in c["stage"])
     if steps is None:  # a tolerance tighter than float32 rounding fails: the errors are real measurements
         strict = verify_json(model_dir, tmp_path / "m.s2m.npz", *FAST, "--tol-network", "1e-9")

@@ -14,7 +14,10 @@ authors' checkpoint directory. Checks, each one line of the table:
    compared on the global joints in millimetres.
 
 The sequence length is W + k·W/2 frames, so the authors' loop emits exactly F frames (it
-appends extra, misaligned frames otherwise) and the runtime's frames line up with it.
+appends extra, misaligned frames otherwise) and the runtime's frames line up with it. With
+`--windows 0` every frame of the recording is checked: when its length is not on that grid, a
+second sequence, the longest such span ending at the recording's last frame, is compared too,
+so the two spans together cover the whole recording.
 
 torch is imported only when the command runs: the CLI imports this module to add its arguments
 on installs without the `parity` extra.
@@ -267,15 +270,16 @@ def network_checks(ref: Any, refm: Any, model: Model, c_norm: np.ndarray, source
 
 
 def sequence_check(ref: Any, refm: Any, model: Model, insole_raw: np.ndarray, steps: int, source: str,
-                   tol_mm: float, rng: np.random.Generator) -> Check:
-    """The authors' loop vs the runtime's on insole_raw [F, 50], both replaying the same draws."""
+                   tol_mm: float, rng: np.random.Generator, span: str = "") -> Check:
+    """The authors' loop vs the runtime's on insole_raw [F, 50], both replaying the same draws
+    (`span`: which frames of a longer recording these are, for the label)."""
     W = model.window
     windows = 1 + (len(insole_raw) - W) // (W // 2)
     draws = rng.standard_normal((windows * (steps + 1), W, 63)).astype(F32)  # authors' order
     reduced = None if steps == model.diffusion_steps else steps
     mine = reconstruct(model, insole_raw, steps=reduced, noise=RecordedNoise(draws, steps))
     theirs = ref.reconstruct_sequence(refm, insole_raw, steps=reduced, noise=draws)
-    stage = f"sequence global joints, mm ({len(insole_raw)} frames, {windows} windows x {steps} steps)"
+    stage = f"sequence global joints, mm ({len(insole_raw)} frames{span}, {windows} windows x {steps} steps)"
     return Check.compare(stage, source, mine.global_joints, theirs.global_joints, tol_mm, scale=1000.0)
 
 
@@ -315,10 +319,12 @@ def verify(model_dir: PathLike, bundle: PathLike, *, insole: Optional[PathLike] 
     steps = T if steps is None else int(steps)
     if not 1 <= steps <= T:
         raise WeightsError(f"--steps {steps}: must be between 1 and the model's diffusion_T {T}")
-    recording = None
+    recording = tail = None
     if insole is not None:
         full = load_insole(insole)
         recording = full[:sequence_frames(len(full), W, windows)]
+        if windows == 0 and len(recording) < len(full):
+            tail = full[len(full) - len(recording):]  # the same length, ending at the last frame
     norm_path = Path(normalizer) if normalizer is not None else None
     ref = _import_reference(threads)
 
@@ -342,7 +348,14 @@ def verify(model_dir: PathLike, bundle: PathLike, *, insole: Optional[PathLike] 
     else:
         mean, std = refm.normalizer.insoles_mean.numpy(), refm.normalizer.insoles_std.numpy()
         raw, source = random_insole(mean, std, sequence_frames(10**9, W, max(1, windows)), rng), "random"
-    report.checks.append(sequence_check(ref, refm, model, raw, steps, source, tol_mm, rng))
+    if tail is None:
+        report.checks.append(sequence_check(ref, refm, model, raw, steps, source, tol_mm, rng))
+        return report
+    F, L = len(full), len(tail)
+    report.checks.append(sequence_check(ref, refm, model, raw, steps, source, tol_mm, rng,
+                                        f" 0..{L - 1} of {F}"))
+    report.checks.append(sequence_check(ref, refm, model, tail, steps, source, tol_mm, rng,
+                                        f" {F - L}..{F - 1} of {F}"))
     return report
 
 
@@ -396,8 +409,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, metavar="S",
                         help="seed of the random inputs and noise draws")
     parser.add_argument("--windows", type=int, default=DEFAULT_WINDOWS, metavar="N",
-                        help=f"windows in the sequence check (default {DEFAULT_WINDOWS}; 0: the whole "
-                             "recording given with --insole)")
+                        help=f"windows in the sequence check (default {DEFAULT_WINDOWS}; 0: every frame of "
+                             "the recording given with --insole, in two spans when its length is off the "
+                             "authors' W + k W/2 grid)")
     parser.add_argument("--normalizer", metavar="FILE",
                         help="normalizer .pth (default MODEL_DIR/normalizer_<config normalizer>.pth)")
     parser.add_argument("--tol-network", type=float, default=DEFAULT_TOL_NETWORK, metavar="X",
