@@ -20,11 +20,16 @@ Per foot:
    wobble while standing); then a stance shorter than `min_stance_s` is dropped (a brief
    partial contact above the on level).
 4. Event times, sub-sample: IC = the last upward crossing of event_frac * W before the stance
-   was triggered, TO = the last downward crossing of event_frac * W before the swing was
+   was triggered, TO = the last downward crossing of to_frac * W before the swing was
    triggered, each linearly interpolated between the two samples around the crossing:
    t = t_k + (L - f_k) / (f_{k+1} - f_k) * (t_{k+1} - t_k). event_frac = 5 % of W (~40 N here):
-   above the swing noise, and low enough to sit near the true instant on the steep edges
-   (2 kN/s and more at heel strike).
+   above the swing noise, and low enough to sit near the true instant on the steep rising edge
+   (2 kN/s and more at heel strike). to_frac = 7 % of W: after the steep unloading of push-off
+   the insole's force tails off for 40-60 ms (about 100 N down to 0 on the shared walks, the toe
+   cells still pressed); the vendor's own step events (the exports' `steps` columns) put toe-off
+   at the start of that tail, a geometric toe-off (the synthetic clips) lies near its end. 7 % of
+   W sits between: measured +24 ms against the vendor on the shared walks, -17 ms against the
+   synthetic truth; initial contact agrees with both within a few ms (+-3 ms, +13 ms).
 
 Timing (`gait_timing`), per foot k: stride = IC_k -> IC_{k+1} (only strides up to
 `max_stride_s`: longer ones contain a pause), stance = IC_k -> TO inside the stride, swing =
@@ -45,6 +50,7 @@ from .samples import SIDES
 ON_FRAC = 0.15
 OFF_FRAC = 0.03
 EVENT_FRAC = 0.05
+TO_FRAC = 0.07
 MIN_STANCE_S = 0.10
 MIN_SWING_S = 0.10
 MAX_GAP_S = 0.2
@@ -58,18 +64,19 @@ class EventConfig:
     on_frac: float = ON_FRAC
     off_frac: float = OFF_FRAC
     event_frac: float = EVENT_FRAC
+    to_frac: float = TO_FRAC
     min_stance_s: float = MIN_STANCE_S
     min_swing_s: float = MIN_SWING_S
     max_gap_s: float = MAX_GAP_S
 
     def checked(self) -> EventConfig:
-        for name in ("on_frac", "off_frac", "event_frac", "min_stance_s", "min_swing_s", "max_gap_s"):
+        for name in ("on_frac", "off_frac", "event_frac", "to_frac", "min_stance_s", "min_swing_s", "max_gap_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0):
                 raise BridgeError(f"gait event setting {name}={value!r} must be a number >= 0")
-        if not self.off_frac < self.event_frac < self.on_frac:
-            raise BridgeError(f"gait event levels must satisfy off_frac < event_frac < on_frac, got "
-                              f"{self.off_frac}, {self.event_frac}, {self.on_frac}")
+        if not (self.off_frac < self.event_frac < self.on_frac and self.off_frac < self.to_frac < self.on_frac):
+            raise BridgeError(f"gait event levels must satisfy off_frac < event_frac, to_frac < on_frac, got "
+                              f"{self.off_frac}, {self.event_frac}, {self.to_frac}, {self.on_frac}")
         return self
 
 
@@ -189,6 +196,7 @@ def _run_stances(t: np.ndarray, f: np.ndarray, load: float,
     """Stances of one gap-free run: (start, end, start is an IC, end is a TO)."""
     n = len(t)
     on, off, level = cfg.on_frac * load, cfg.off_frac * load, cfg.event_frac * load
+    level_to = cfg.to_frac * load
     decisive = (f > on) | (f < off)
     if not decisive.any():
         return []
@@ -202,9 +210,10 @@ def _run_stances(t: np.ndarray, f: np.ndarray, load: float,
     # Event times on the event level, searched back from each trigger.
     below = f < level
     up = np.nonzero(below[:-1] & ~below[1:])[0]  # level crossed upwards between k and k+1
-    down = np.nonzero(~below[:-1] & below[1:])[0]
+    below_to = f < level_to
+    down = np.nonzero(~below_to[:-1] & below_to[1:])[0]
     ic = _event_times(t, f, up, rises, level)
-    to = _event_times(t, f, down, falls, level)
+    to = _event_times(t, f, down, falls, level_to)
     # Assemble stances in time order.
     stances: List[List] = []
     starts = sorted([(float(x), True) for x in ic])

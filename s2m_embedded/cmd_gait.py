@@ -84,7 +84,7 @@ def plot(report: GaitReport, path: Path) -> None:
         ax_f.plot(foot.t_s, foot.force, color=colours[side], lw=0.8, label=f"{side} total force")
         ax_f.plot(foot.initial_contact_s, [report.events.standing_load_n * report.events.config.event_frac]
                   * len(foot.initial_contact_s), "v", color=colours[side], ms=5)
-        ax_f.plot(foot.toe_off_s, [report.events.standing_load_n * report.events.config.event_frac]
+        ax_f.plot(foot.toe_off_s, [report.events.standing_load_n * report.events.config.to_frac]
                   * len(foot.toe_off_s), "^", color=colours[side], ms=5, mfc="none")
         track = report.tracks[side]
         ax_p.plot(track.position[:, 0], track.position[:, 2], color=colours[side], lw=1, label=side)

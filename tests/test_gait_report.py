@@ -209,7 +209,7 @@ def test_real_walks_events_agree_with_the_vendor_and_distances_agree(real_report
         for side in SIDES:
             vic, vto = _vendor_events(rec, side)
             foot = report.events.feet[side]
-            for vendor, ours, bound in ((vic, foot.initial_contact_s, 15.0), (vto, foot.toe_off_s, 45.0)):
+            for vendor, ours, bound in ((vic, foot.initial_contact_s, 15.0), (vto, foot.toe_off_s, 30.0)):
                 err = 1000 * (ours[np.argmin(np.abs(ours[None] - vendor[:, None]), axis=1)] - vendor)
                 assert np.median(np.abs(err)) <= bound, (name, side, err)
     normal, fast = (real_reports[n][1] for n in ("normal", "fast"))
