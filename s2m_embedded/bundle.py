@@ -18,10 +18,19 @@ A bundle is a NumPy `.npz` (a zip of `.npy` arrays, loadable with `allow_pickle=
 
 `expected_shapes(config)` is the single statement of which tensors each network has; the
 converter checks checkpoints against it and the runtime checks bundles against it.
+
+Limits, checked before anything is allocated (far above the authors' model: d 256, 2 layers, W 100,
+T 200, 3.6 M parameters): each config dimension at most `CONFIG_LIMITS`, at most `MAX_PARAMETERS`
+(2^28) parameters in all; a bundle file at most `MAX_BUNDLE_BYTES` (2 GiB), its manifest JSON at
+most 1 MiB and 32 levels deep; each member's `.npy` header must agree with the member's size, and
+arrays may not add up to more than 16 times the file (see bounded.py). Every array and normalizer
+value must be finite, every normalizer std positive.
 """
 from __future__ import annotations
 
 import json
+import math
+import re
 import zipfile
 from io import BytesIO
 from pathlib import Path
@@ -29,6 +38,7 @@ from typing import Any, Dict, List, Tuple
 
 import numpy as np
 
+from . import bounded
 from .atomic import atomic_file
 from .errors import S2MError
 from .scheduler import SAMPLERS
@@ -50,6 +60,13 @@ REQUIRED_CONFIG = (
     "input_dim", "input_T", "output_dim", "hidden_dim", "num_layers", "transformer_n_heads",
     "transformer_d_ff", "diffusion_T",
 )
+# Largest value of each config dimension this runtime accepts; no real model comes near.
+CONFIG_LIMITS = {
+    "input_T": 4096, "hidden_dim": 4096, "num_layers": 64, "transformer_n_heads": 256,
+    "transformer_d_ff": 32768, "diffusion_T": 100_000,
+}
+MAX_PARAMETERS = 1 << 28
+MAX_BUNDLE_BYTES = 2 << 30
 
 BUNDLE_SUFFIX = ".npz"  # bundles are named NAME.s2m.npz; .npz is what numpy can open
 FALLBACK_STEPS = 20  # respaced DDPM steps for a bundle that recommends none
@@ -100,7 +117,10 @@ def check_config(config: Dict[str, Any], where: str) -> None:
         raise S2MError(f"{where}: config lacks {', '.join(missing)}; is this a Step2Motion copy_config.json?")
     for k in REQUIRED_CONFIG:
         if not isinstance(config[k], int) or isinstance(config[k], bool) or config[k] <= 0:
-            raise S2MError(f"{where}: config {k} = {config[k]!r}, a positive integer expected")
+            raise S2MError(f"{where}: config {k} = {config[k]!r:.40}, a positive integer expected")
+        if k in CONFIG_LIMITS and config[k] > CONFIG_LIMITS[k]:
+            raise S2MError(f"{where}: config {k} = {config[k]}, more than any real model "
+                           f"(at most {CONFIG_LIMITS[k]} accepted)")
     if (config["input_dim"], config["output_dim"]) != (50, 66):
         got = f"{config['input_dim']}/{config['output_dim']}"
         raise S2MError(f"{where}: input_dim/output_dim are {got}, 50/66 expected")
@@ -110,9 +130,18 @@ def check_config(config: Dict[str, Any], where: str) -> None:
     if W % 2:
         raise S2MError(f"{where}: input_T {W} must be even (windows overlap by half)")
     if config.get("prediction_mode", "x0") != "x0":
-        raise S2MError(f"{where}: prediction_mode {config['prediction_mode']!r}: only 'x0' models are supported")
+        raise S2MError(f"{where}: prediction_mode {config['prediction_mode']!r:.40}: only 'x0' models are supported")
     if config.get("model_type", "transformer") != "transformer":
-        raise S2MError(f"{where}: model_type {config['model_type']!r}: only 'transformer' models are supported")
+        raise S2MError(f"{where}: model_type {config['model_type']!r:.40}: only 'transformer' models are supported")
+    n = parameter_count(config)
+    if n > MAX_PARAMETERS:
+        raise S2MError(f"{where}: this config means {n} parameters, more than any real model "
+                       f"(at most {MAX_PARAMETERS} accepted)")
+
+
+def parameter_count(config: Dict[str, Any]) -> int:
+    """Parameters the config's three networks hold (the config's dimensions must be within CONFIG_LIMITS)."""
+    return sum(math.prod(s) for shapes in expected_shapes(config).values() for s in shapes.values())
 
 
 def _linear(prefix: str, n_in: int, n_out: int, bias: bool = True) -> Dict[str, Shape]:
@@ -201,48 +230,83 @@ def write(path: str | Path, manifest: Dict[str, Any], arrays: Dict[str, Dict[str
         np.savez(f, **flat)
 
 
-def read(path: str | Path) -> Tuple[Dict[str, Any], Dict[str, Dict[str, np.ndarray]]]:
-    """Read and validate a bundle: (manifest, network -> {key: float32 array})."""
-    path = check_bundle_name(path)
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            if MANIFEST_KEY not in npz.files:
-                raise S2MError(f"{path}: not an s2m bundle (no manifest); convert checkpoints with s2m-convert")
-            manifest = json.loads(bytes(npz[MANIFEST_KEY]).decode())
-            flat = {k: npz[k] for k in npz.files if k != MANIFEST_KEY}
-    except S2MError:
-        raise
-    except FileNotFoundError:
-        raise S2MError(f"{path}: no such bundle") from None
-    except (zipfile.BadZipFile, EOFError, ValueError, OSError, UnicodeDecodeError) as e:
-        raise S2MError(f"{path}: truncated or not an s2m bundle ({type(e).__name__}); convert it again") from None
+def _check_manifest(manifest: Any, path: Path) -> Dict[str, Any]:
+    """The manifest's fields the runtime and `s2m info` use, each checked for type and range."""
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
-        raise S2MError(f"{path}: not an s2m bundle (format {manifest.get('format')!r})")
+        got = manifest.get("format") if isinstance(manifest, dict) else f"a JSON {type(manifest).__name__}"
+        raise S2MError(f"{path}: not an s2m bundle (manifest format {got!r:.40}); convert it with s2m-convert")
     if manifest.get("version") != FORMAT_VERSION:
         raise S2MError(
-            f"{path}: bundle format version {manifest.get('version')}, this runtime reads {FORMAT_VERSION}; "
+            f"{path}: bundle format version {manifest.get('version')!r:.20}, this runtime reads {FORMAT_VERSION}; "
             "convert the checkpoints again with this s2m-convert"
         )
     config = manifest.get("config")
     if not isinstance(config, dict):
         raise S2MError(f"{path}: manifest has no config")
     check_config(config, str(path))
+    nid = manifest.get("normalizer_id")
+    if not isinstance(nid, int) or isinstance(nid, bool):
+        raise S2MError(f"{path}: manifest has no integer normalizer_id; the bundle is damaged, convert it again")
+    norm = manifest.get("normalizer")
+    if not isinstance(norm, dict):
+        raise S2MError(f"{path}: manifest has no normalizer")
+    if not isinstance(norm.get("id"), int) or isinstance(norm.get("id"), bool):
+        raise S2MError(f"{path}: manifest normalizer has no integer id")
+    for k, n in NORMALIZER_FIELDS.items():
+        v = norm.get(k)
+        if not (isinstance(v, list) and len(v) == n
+                and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+            raise S2MError(f"{path}: manifest normalizer {k} must be a list of {n} numbers")
+        a = np.asarray(v, np.float64).astype(np.float32)
+        if not np.all(np.isfinite(a)):
+            raise S2MError(f"{path}: manifest normalizer {k} holds NaN or Inf (or a value float32 cannot hold)")
+        if k.endswith("_std") and not np.all(a > 0):
+            raise S2MError(f"{path}: manifest normalizer {k} holds a zero or negative std; it cannot normalize")
+    sources = manifest.get("sources", {})
+    if not isinstance(sources, dict) or not all(
+        isinstance(name, str) and isinstance(src, dict) and isinstance(src.get("sha256"), str)
+        and re.fullmatch(r"[0-9a-f]{64}", src["sha256"])
+        and (src.get("bytes") is None or (isinstance(src["bytes"], int) and src["bytes"] >= 0))
+        for name, src in sources.items()
+    ):
+        raise S2MError(f"{path}: manifest sources malformed ({{file: {{sha256, bytes}}}} expected)")
+    if not isinstance(manifest.get("converter", ""), str):
+        raise S2MError(f"{path}: manifest converter is not a string")
+    return manifest
+
+
+def read(path: str | Path) -> Tuple[Dict[str, Any], Dict[str, Dict[str, np.ndarray]]]:
+    """Read and validate a bundle: (manifest, network -> {key: float32 array}), every array finite."""
+    path = check_bundle_name(path)
+    try:
+        flat = bounded.read_npz(path, MAX_BUNDLE_BYTES, what="s2m bundle")
+    except FileNotFoundError:
+        raise S2MError(f"{path}: no such bundle") from None
+    except PermissionError:
+        raise S2MError(f"{path}: not readable (permission denied)") from None
+    if MANIFEST_KEY not in flat:
+        raise S2MError(f"{path}: not an s2m bundle (no manifest); convert checkpoints with s2m-convert")
+    raw = flat.pop(MANIFEST_KEY)
+    if raw.dtype != np.uint8 or raw.ndim != 1:
+        raise S2MError(f"{path}: manifest is {raw.dtype}{list(raw.shape)}, uint8 JSON bytes expected")
+    manifest = _check_manifest(bounded.json_loads(raw.tobytes(), f"{path}: manifest"), path)
+    config = manifest["config"]
     arrays: Dict[str, Dict[str, np.ndarray]] = {net: {} for net in NETWORKS}
     for k, v in flat.items():
         net, _, key = k.partition("/")
         if net not in arrays or v.dtype != np.float32:
-            raise S2MError(f"{path}: unexpected array {k} ({v.dtype}); the bundle is damaged")
+            raise S2MError(f"{path}: unexpected array {k[:80]} ({v.dtype}); the bundle is damaged")
         arrays[net][key] = v
     expected = expected_shapes(config)
     problems = [p for net in NETWORKS for p in shape_problems(net, arrays[net], expected[net])]
     if problems:
         raise S2MError(f"{path}: bundle does not match its config: " + "; ".join(problems[:6]))
-    norm = manifest.get("normalizer", {})
-    for k, n in NORMALIZER_FIELDS.items():
-        if len(norm.get(k, ())) != n:
-            raise S2MError(f"{path}: manifest normalizer {k} must have {n} values")
     if "defaults" in manifest:
         check_defaults(manifest["defaults"], int(config["diffusion_T"]), str(path))
+    for net in NETWORKS:
+        for key, v in arrays[net].items():
+            if not np.isfinite(v).all():
+                raise S2MError(f"{path}: {net}/{key} holds NaN or Inf; the model would output garbage")
     return manifest, arrays
 
 

@@ -244,12 +244,10 @@ def test_unusable_inputs_are_one_line_errors(small: Dict[str, Path], tmp_path: P
                    "39 frames", "40")
 
 
-def test_nan_in_a_bundle_fails_and_says_so(small: Dict[str, Path], tmp_path: Path) -> None:
+def test_nan_in_a_bundle_is_refused_at_load_naming_the_array(small: Dict[str, Path], tmp_path: Path) -> None:
     with np.load(small["bundle"], allow_pickle=False) as npz:
         arrays = {k: npz[k] for k in npz.files}
     arrays["model_trans/linear.bias"] = np.full(3, np.nan, np.float32)
     np.savez(tmp_path / "nan.s2m.npz", **arrays)
     proc = s2m_verify(small["dir"], tmp_path / "nan.s2m.npz", *FAST)
-    assert proc.returncode == 1, proc.stdout + proc.stderr
-    assert "FAIL model_trans.pth displacement: the runtime output holds NaN or Inf" in proc.stdout
-    assert "(suspect model_trans.pth; also failed: sequence global joints, mm)" in proc.stdout
+    one_line_error(proc, "nan.s2m.npz", "model_trans/linear.bias holds NaN or Inf")

@@ -2,20 +2,26 @@
 
 Everything is checked before anything is written: the config, every network's keys and shapes
 against it (all problems listed in one error), the normalizer id stored in every checkpoint,
-and finiteness of every weight. torch is not needed (weights_tools.torch_zip reads the files).
+and finiteness of every weight and normalizer value after the cast to float32 (a float64 1e300
+becomes inf there), with every normalizer std positive. torch is not needed
+(weights_tools.torch_zip reads the files).
+
+Limits (checked before anything is allocated): `copy_config.json` is a regular file of at most
+1 MiB, JSON nested at most 32 deep, its dimensions within `bundle.CONFIG_LIMITS` and at most
+`bundle.MAX_PARAMETERS` parameters; each checkpoint within torch_zip's limits. A FIFO, device or
+directory in place of any of these files is refused without blocking.
 """
 from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from s2m_embedded import bundle
+from s2m_embedded import bounded, bundle
 from s2m_embedded.errors import S2MError
 from s2m_embedded.scheduler import SAMPLERS
 
@@ -23,6 +29,7 @@ from . import torch_zip
 from .errors import WeightsError
 
 CONVERTER_VERSION = "1.0"
+MAX_CONFIG_BYTES = 1 << 20
 
 
 def file_sha256(path: Path) -> str:
@@ -38,11 +45,12 @@ def read_config(model_dir: Path, check: bool = True) -> Dict[str, Any]:
     """MODEL_DIR/copy_config.json as a dict; with `check`, refused unless this runtime can run it."""
     path = model_dir / "copy_config.json"
     try:
-        config = json.loads(path.read_text())
+        text = bounded.read_regular(path, MAX_CONFIG_BYTES, "copy_config.json", WeightsError)
     except FileNotFoundError:
         raise WeightsError(f"{path}: missing; MODEL_DIR must be the authors' model directory") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise WeightsError(f"{path}: not valid JSON ({e})") from None
+    except OSError as e:
+        raise WeightsError(f"{path}: cannot read: {e.strerror}") from None
+    config = bounded.json_loads(text, str(path), WeightsError)
     if not isinstance(config, dict):
         raise WeightsError(f"{path}: a JSON object of the authors' config keys expected")
     if not check:
@@ -73,10 +81,15 @@ def _read_normalizer(path: Path) -> Dict[str, Any]:
         v = attrs.get(name)
         if not isinstance(v, np.ndarray) or v.shape != (n,):
             raise WeightsError(f"{path}: normalizer {name} missing or not {n} values")
-        if not np.all(np.isfinite(v)):
-            raise WeightsError(f"{path}: normalizer {name} holds NaN or Inf")
-        out[name] = [float(x) for x in v.astype(np.float32)]
-    if not isinstance(attrs.get("id"), int):
+        if v.dtype.kind not in "fiu":
+            raise WeightsError(f"{path}: normalizer {name} is {v.dtype}, numbers expected")
+        v32 = v.astype(np.float32)
+        if not np.all(np.isfinite(v32)):
+            raise WeightsError(f"{path}: normalizer {name} holds NaN or Inf (as float32)")
+        if name.endswith("_std") and not np.all(v32 > 0):
+            raise WeightsError(f"{path}: normalizer {name} holds a zero or negative std; it cannot normalize")
+        out[name] = [float(x) for x in v32]
+    if not isinstance(attrs.get("id"), int) or isinstance(attrs.get("id"), bool):
         raise WeightsError(f"{path}: normalizer has no integer id")
     out["id"] = attrs["id"]
     return out
@@ -133,14 +146,14 @@ def convert(model_dir: str | Path, output: str | Path, normalizer: str | Path | 
                 "pass the model's own normalizer with --normalizer"
             )
         tensors = {k: v for k, v in sd.items() if k != "normalizer_id"}
-        bad = [k for k, v in tensors.items() if not isinstance(v, np.ndarray)]
+        bad = [str(k)[:60] for k, v in tensors.items() if not isinstance(k, str) or not isinstance(v, np.ndarray)]
         if bad:
-            raise WeightsError(f"{path}: entries that are not tensors: {', '.join(bad[:5])}")
+            raise WeightsError(f"{path}: entries that are not named tensors: {', '.join(bad[:5])}")
         problems += bundle.shape_problems(net, tensors, expected[net])
-        for k, v in tensors.items():
-            if v.dtype.kind == "f" and not np.all(np.isfinite(v)):
-                problems.append(f"{net}: {k} holds NaN or Inf")
         arrays[net] = {k: v.astype(np.float32) for k, v in tensors.items()}
+        for k, v in arrays[net].items():  # after the cast: a float64 1e300 is inf in float32
+            if not np.all(np.isfinite(v)):
+                problems.append(f"{net}: {k} holds NaN or Inf (as float32)")
         sources[path.name] = {"sha256": file_sha256(path), "bytes": path.stat().st_size}
     if problems:
         shown = "; ".join(problems[:12]) + (f"; and {len(problems) - 12} more" if len(problems) > 12 else "")
