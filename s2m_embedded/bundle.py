@@ -257,7 +257,8 @@ def _check_manifest(manifest: Any, path: Path) -> Dict[str, Any]:
         if not (isinstance(v, list) and len(v) == n
                 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
             raise S2MError(f"{path}: manifest normalizer {k} must be a list of {n} numbers")
-        a = np.asarray(v, np.float64).astype(np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow to inf is refused just below
+            a = np.asarray(v, np.float64).astype(np.float32)
         if not np.all(np.isfinite(a)):
             raise S2MError(f"{path}: manifest normalizer {k} holds NaN or Inf (or a value float32 cannot hold)")
         if k.endswith("_std") and not np.all(a > 0):

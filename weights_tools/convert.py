@@ -83,7 +83,8 @@ def _read_normalizer(path: Path) -> Dict[str, Any]:
             raise WeightsError(f"{path}: normalizer {name} missing or not {n} values")
         if v.dtype.kind not in "fiu":
             raise WeightsError(f"{path}: normalizer {name} is {v.dtype}, numbers expected")
-        v32 = v.astype(np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow to inf is refused just below
+            v32 = v.astype(np.float32)
         if not np.all(np.isfinite(v32)):
             raise WeightsError(f"{path}: normalizer {name} holds NaN or Inf (as float32)")
         if name.endswith("_std") and not np.all(v32 > 0):
@@ -150,7 +151,8 @@ def convert(model_dir: str | Path, output: str | Path, normalizer: str | Path | 
         if bad:
             raise WeightsError(f"{path}: entries that are not named tensors: {', '.join(bad[:5])}")
         problems += bundle.shape_problems(net, tensors, expected[net])
-        arrays[net] = {k: v.astype(np.float32) for k, v in tensors.items()}
+        with np.errstate(over="ignore", invalid="ignore"):
+            arrays[net] = {k: v.astype(np.float32) for k, v in tensors.items()}
         for k, v in arrays[net].items():  # after the cast: a float64 1e300 is inf in float32
             if not np.all(np.isfinite(v)):
                 problems.append(f"{net}: {k} holds NaN or Inf (as float32)")

@@ -183,7 +183,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
             except KeyError:
                 raise WeightsError(f"{self._where}: storage '{entry[:80]}' is missing from the zip") from None
             nbytes = numel * dtype.itemsize
-            if info.file_size < nbytes:
+            if info.file_size != nbytes:  # torch writes each storage's bytes exactly
                 raise WeightsError(f"{self._where}: storage '{key[:40]}' holds {info.file_size} bytes, "
                                    f"{numel} x {dtype.itemsize} expected")
             self._spend(nbytes, f"storage '{key[:40]}' ({numel} elements)")
@@ -205,7 +205,8 @@ def _short(obj: Any) -> str:
 
 
 def load(path: str | Path) -> Any:
-    """Unpickle a torch zip checkpoint into OrderedDicts of NumPy arrays (or a `Normalizer`)."""
+    """Unpickle a torch zip checkpoint into OrderedDicts of NumPy arrays (or a `Normalizer`);
+    anything else at the top (a list, a tuple) is refused."""
     path = Path(path)
     where = str(path)
     try:
@@ -267,4 +268,10 @@ def _load(f: Any, where: str) -> Any:
         except ValueError as e:  # an unknown opcode, or an argument that runs past the end
             raise WeightsError(f"{where}: corrupt pickle in checkpoint ({str(e)[:100]})") from None
         budget = min(MAX_STORAGE_BYTES, max(MAX_INFLATION * size, 1 << 20))
-        return _RestrictedUnpickler(io.BytesIO(data), zf, top, order, where, budget).load()
+        obj = _RestrictedUnpickler(io.BytesIO(data), zf, top, order, where, budget).load()
+    if isinstance(obj, dict):
+        if not all(isinstance(k, str) for k in obj):
+            raise WeightsError(f"{where}: a state dict whose keys are not all names")
+    elif not isinstance(obj, Normalizer):
+        raise WeightsError(f"{where}: holds a {type(obj).__name__}, not a state dict or a Normalizer")
+    return obj
