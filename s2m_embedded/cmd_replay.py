@@ -30,18 +30,18 @@ from typing import Any, Callable, Dict, List, Optional, TextIO
 import numpy as np
 
 from firmware_bridge.imu_frame import DEFAULT_GAIN
-from firmware_bridge.opengo import read_opengo
+from firmware_bridge.opengo import Event, read_opengo
 
 from . import __version__
 from .errors import S2MError
 from .kernels import check_threads
 from .metrics import compute_metrics, format_metrics
 from .model import Model, load_model
-from .outputs import check_outputs, write_outputs
+from .outputs import check_outputs, event_records, write_outputs
 from .ring import PoseWriter
 from .scheduler import SAMPLERS
 from .sequence import FPS, Motion, Reconstructor, plan_windows
-from .session_file import FORMAT_KEY, FrameTable, fill_gaps, read_session, session_frames
+from .session_file import FORMAT_KEY, FrameTable, read_session, session_frames
 
 DEFAULT_RING_CAPACITY = 1024  # 34 s of poses at 30 Hz
 
@@ -145,6 +145,7 @@ class ReplayInput:
     gain: Optional[float] = None
     notes: List[str] = field(default_factory=list)
     header: Dict[str, str] = field(default_factory=dict)  # a session recording's header lines
+    events: List[Event] = field(default_factory=list)  # an OpenGo export's marked events
 
 
 def _is_session_file(path: Path) -> bool:
@@ -192,7 +193,9 @@ def load_input(path: Path, gain: Optional[float] = None) -> ReplayInput:
             result.notes.append("partial recording: the session did not end cleanly; replaying what was saved")
         return result
     g = DEFAULT_GAIN if gain is None else gain
-    return ReplayInput(fill_gaps(read_opengo(path).world_resampled(gain=g)), "opengo", gain=g)
+    recording = read_opengo(path)
+    # streamed: the file's rows pass through once, only the 30 Hz frames are kept
+    return ReplayInput(session_frames(recording.samples(), g), "opengo", gain=g, events=recording.events)
 
 
 # ---- progress ----------------------------------------------------------------------------------
@@ -298,7 +301,7 @@ def _config(args: argparse.Namespace, model: Model, model_file: Path, data: Repl
         "window": model.window, "diffusion_T": model.diffusion_steps, "steps": steps, "sampler": args.sampler,
         "w": args.w, "seed": args.seed, "vertical_th": bool(args.vertical_th), "gain": data.gain, "fps": FPS,
         "frames": len(data.frames), "dropped_leading_frames": data.frames.dropped,
-        "held_frames": data.frames.held,
+        "held_frames": data.frames.held, "events": len(data.events),
     }
 
 
@@ -350,9 +353,10 @@ def run(args: argparse.Namespace) -> int:
     wall = time.monotonic() - t0
     steps = int(motion.info["steps"])
     metrics = compute_metrics(motion.global_joints, data.truth, FPS) if data.truth is not None else None
+    events = event_records(data.events, frames.t_s, FPS) if data.events else None
     written = write_outputs(outputs, motion, config=_config(args, model, model_file, data, steps),
                             insole=frames.features, flags=frames.flags, t=frames.t_s,
-                            skeleton=args.skeleton, metrics=metrics)
+                            skeleton=args.skeleton, metrics=metrics, events=events)
     duration = F / FPS
     print(f"s2m replay: {path.name}: {F} frames ({duration:.2f} s at 30 Hz), {motion.info['windows']} windows "
           f"x {steps} steps ({args.sampler}, w {args.w:g}) in {wall:.2f} s = {duration / max(wall, 1e-9):.1f}x "

@@ -8,10 +8,13 @@ is killed leaves `*.partial` files, never a truncated `OUT`.
 - `.npz` (numpy, no pickles): `global_joints` [F, 22, 3], `root` [F, 3], `relative_joints` [F, 21, 3]
   (metres, Y up, world orientation), `poses_normalized` [F, 66] (model units), `insole` [F, 50]
   (the model's input frames, world-frame acceleration) when known, `flags` [F] uint32, `t` [F] float64
-  seconds, `fps` (scalar), `joint_names` [22], `config` (JSON text: model, sampler, source, ...) and,
-  with ground truth, `metrics` (JSON text, cm). `s2m replay OUT.npz` reconstructs it again.
+  seconds, `fps` (scalar), `joint_names` [22], `config` (JSON text: model, sampler, source, ...),
+  with ground truth `metrics` (JSON text, cm) and, for an input with marked events (OpenGo event
+  columns), `events` (JSON text: a list of {"t", "side", "label", "value", "frame"}).
+  `s2m replay OUT.npz` reconstructs it again.
 - `.jsonl`: one pose a line, {"frame": i, "t": s, "flags": f, "root": [x, y, z], "joints": [[x, y, z] x 22]}
-  (metres, 6 decimals), the same fields as `s2m tail` prints (with "frame" for "seq").
+  (metres, 6 decimals), the same fields as `s2m tail` prints (with "frame" for "seq"); the frame
+  nearest a marked event also has "events": [{"t", "side", "label", "value"}].
 - `.bvh`: `bvh.write_bvh` on the UnderPressure skeleton or `--skeleton`, feet on the floor.
 
 Pose flags (`flags`, also the ring records' flags): bit 0 an insole frame was interpolated across
@@ -94,7 +97,8 @@ def _flags_or_zero(flags: Optional[np.ndarray], n: int) -> np.ndarray:
 
 def npz_arrays(motion: Motion, *, config: Dict[str, Any], insole: Optional[np.ndarray] = None,
                flags: Optional[np.ndarray] = None, t: Optional[np.ndarray] = None,
-               metrics: Optional[Dict[str, float]] = None) -> Dict[str, np.ndarray]:
+               metrics: Optional[Dict[str, float]] = None,
+               events: Optional[Sequence[Dict[str, Any]]] = None) -> Dict[str, np.ndarray]:
     """The arrays of a pose `.npz` (module docstring)."""
     n = len(motion)
     arrays: Dict[str, np.ndarray] = {
@@ -112,35 +116,67 @@ def npz_arrays(motion: Motion, *, config: Dict[str, Any], insole: Optional[np.nd
         arrays["insole"] = np.asarray(insole, F32)
     if metrics is not None:
         arrays["metrics"] = np.asarray(json.dumps(metrics, sort_keys=True))
+    if events is not None:
+        arrays["events"] = np.asarray(json.dumps(list(events), sort_keys=True))
     return arrays
 
 
 def write_npz(path: Union[str, Path], motion: Motion, *, config: Dict[str, Any],
               insole: Optional[np.ndarray] = None, flags: Optional[np.ndarray] = None,
-              t: Optional[np.ndarray] = None, metrics: Optional[Dict[str, float]] = None) -> None:
+              t: Optional[np.ndarray] = None, metrics: Optional[Dict[str, float]] = None,
+              events: Optional[Sequence[Dict[str, Any]]] = None) -> None:
     """Write a pose `.npz` atomically."""
-    arrays = npz_arrays(motion, config=config, insole=insole, flags=flags, t=t, metrics=metrics)
+    arrays = npz_arrays(motion, config=config, insole=insole, flags=flags, t=t, metrics=metrics, events=events)
     with atomic_file(Path(path), "wb") as f:
         np.savez(f, **arrays)
 
 
 def jsonl_lines(joints: np.ndarray, root: np.ndarray, flags: np.ndarray, t: np.ndarray,
-                first_frame: int = 0) -> List[str]:
-    """One JSON line (with its newline) per pose.  joints [n, 22, 3], root [n, 3], flags [n], t [n]."""
+                first_frame: int = 0, events: Optional[Sequence[Dict[str, Any]]] = None) -> List[str]:
+    """One JSON line (with its newline) per pose.  joints [n, 22, 3], root [n, 3], flags [n], t [n].
+
+    `events` (dicts with a "frame" key, as `event_records` gives) add an "events" list to the line
+    of their frame."""
     # float32 -> float64 before rounding, so 0.123456 prints as such and not as 0.12345600128173828
     j = np.round(np.asarray(joints, np.float64), JSON_DECIMALS).tolist()
     r = np.round(np.asarray(root, np.float64), JSON_DECIMALS).tolist()
-    return [json.dumps({"frame": first_frame + i, "t": round(float(ti), 6), "flags": int(fi), "root": ri,
-                        "joints": ji}, separators=(",", ":")) + "\n"
-            for i, (ji, ri, fi, ti) in enumerate(zip(j, r, np.asarray(flags).tolist(), np.asarray(t).tolist()))]
+    at: Dict[int, List[Dict[str, Any]]] = {}
+    for e in events or ():
+        if e.get("frame") is not None:
+            at.setdefault(int(e["frame"]), []).append({k: v for k, v in e.items() if k != "frame"})
+    lines = []
+    for i, (ji, ri, fi, ti) in enumerate(zip(j, r, np.asarray(flags).tolist(), np.asarray(t).tolist())):
+        record: Dict[str, Any] = {"frame": first_frame + i, "t": round(float(ti), 6), "flags": int(fi), "root": ri,
+                                  "joints": ji}
+        if first_frame + i in at:
+            record["events"] = at[first_frame + i]
+        lines.append(json.dumps(record, separators=(",", ":")) + "\n")
+    return lines
+
+
+def event_records(events: Sequence[Sequence[Any]], frame_t: np.ndarray, fps: float) -> List[Dict[str, Any]]:
+    """Marked events (time s, side, label, value) as JSON-safe dicts, each with the index of the
+    frame nearest its time ("frame": None when no frame lies within one frame period)."""
+    out: List[Dict[str, Any]] = []
+    times = np.asarray(frame_t, np.float64)
+    for t_s, side, label, value in events:
+        frame = None
+        if len(times):
+            after = int(np.searchsorted(times, t_s))
+            k = min((i for i in (after - 1, after) if 0 <= i < len(times)), key=lambda i: abs(times[i] - t_s))
+            frame = k if abs(times[k] - t_s) <= 1.0 / fps else None
+        if isinstance(value, float) and not np.isfinite(value):
+            value = None  # JSON has no NaN
+        out.append({"t": round(float(t_s), 6), "side": side, "label": label, "value": value, "frame": frame})
+    return out
 
 
 def write_jsonl(path: Union[str, Path], motion: Motion, *, flags: Optional[np.ndarray] = None,
-                t: Optional[np.ndarray] = None) -> None:
+                t: Optional[np.ndarray] = None, events: Optional[Sequence[Dict[str, Any]]] = None) -> None:
     """Write poses as JSON lines atomically."""
     n = len(motion)
     times = _frame_times(n, motion.fps, motion.start) if t is None else t
-    lines = jsonl_lines(motion.global_joints, motion.root, _flags_or_zero(flags, n), times, motion.start)
+    lines = jsonl_lines(motion.global_joints, motion.root, _flags_or_zero(flags, n), times, motion.start, events)
     with atomic_file(Path(path), "w") as f:
         f.writelines(lines)
 
@@ -148,16 +184,20 @@ def write_jsonl(path: Union[str, Path], motion: Motion, *, flags: Optional[np.nd
 def write_outputs(paths: Sequence[Union[str, Path]], motion: Motion, *, config: Dict[str, Any],
                   insole: Optional[np.ndarray] = None, flags: Optional[np.ndarray] = None,
                   t: Optional[np.ndarray] = None, skeleton: SkeletonArg = None,
-                  metrics: Optional[Dict[str, float]] = None) -> List[Path]:
-    """Write `motion` to every path, the format chosen by its extension; returns the paths."""
+                  metrics: Optional[Dict[str, float]] = None,
+                  events: Optional[Sequence[Dict[str, Any]]] = None) -> List[Path]:
+    """Write `motion` to every path, the format chosen by its extension; returns the paths.
+
+    `events` (`event_records`) go into the `.npz` (`events`, JSON text) and onto their frames'
+    `.jsonl` lines."""
     written = []
     for p in paths:
         path = Path(p)
         kind = output_kind(path)
         if kind == "npz":
-            write_npz(path, motion, config=config, insole=insole, flags=flags, t=t, metrics=metrics)
+            write_npz(path, motion, config=config, insole=insole, flags=flags, t=t, metrics=metrics, events=events)
         elif kind == "jsonl":
-            write_jsonl(path, motion, flags=flags, t=t)
+            write_jsonl(path, motion, flags=flags, t=t, events=events)
         else:
             write_bvh(path, motion.global_joints, fps=motion.fps, skeleton=skeleton)
         written.append(path)

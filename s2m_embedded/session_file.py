@@ -38,10 +38,9 @@ from __future__ import annotations
 import heapq
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, NamedTuple, Optional, Sequence, TextIO, Tuple, Union
+from typing import Dict, Iterable, List, NamedTuple, Optional, Sequence, TextIO, Tuple, Union
 
 import numpy as np
 
@@ -204,13 +203,21 @@ def _tail_state(path: Path) -> Tuple[bool, bool]:
 def _read_recording(path: Path, cut_last_line: bool) -> Recording:
     if not cut_last_line:
         return read_opengo(path, trim=False)
-    data = path.read_bytes()
-    with tempfile.TemporaryDirectory() as tmp:
-        whole = Path(tmp) / path.name
-        whole.write_bytes(data[: data.rfind(b"\n") + 1])
-        recording = read_opengo(whole, trim=False)
-    recording.source = str(path)
-    return recording
+    return read_opengo(path, trim=False, end_offset=_after_last_newline(path))
+
+
+def _after_last_newline(path: Path) -> int:
+    """Byte offset just after the file's last newline (0 without one), read from the end."""
+    with open(path, "rb") as f:
+        end = f.seek(0, os.SEEK_END)
+        while end > 0:
+            start = max(0, end - 65536)
+            f.seek(start)
+            cut = f.read(end - start).rfind(b"\n")
+            if cut >= 0:
+                return start + cut + 1
+            end = start
+    return 0
 
 
 def recording_samples(recording: Recording) -> List[Sample]:
@@ -329,11 +336,42 @@ def fill_gaps(resampled: Resampled) -> FrameTable:
     return frame_table(frames, filler)
 
 
-def session_frames(samples: Sequence[Sample], gain: float = DEFAULT_GAIN) -> FrameTable:
-    """Model frames of recorded samples in arrival order: what FramePipeline gave live."""
+def session_frames(samples: Iterable[Sample], gain: float = DEFAULT_GAIN) -> FrameTable:
+    """Model frames of recorded samples in arrival order: what FramePipeline gave live.
+
+    The samples are consumed as they come (an iterator streams a file through), and the frames
+    are kept as arrays only, about 210 bytes per 30 Hz frame."""
     pipeline = FramePipeline(gain)
-    frames = [f for s in samples for f in pipeline.push(s)] + pipeline.flush()
-    return frame_table(frames, pipeline.filler)
+    table = _TableBuilder()
+    for s in samples:
+        table.extend(pipeline.push(s))
+    table.extend(pipeline.flush())
+    return table.done(pipeline.filler)
+
+
+class _TableBuilder:
+    """Frames appended into growing arrays (no per-frame Python objects kept)."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.t = np.zeros(1024)
+        self.features = np.zeros((1024, FEATURES), np.float32)
+        self.flags = np.zeros(1024, np.uint32)
+
+    def extend(self, frames: Sequence[ModelFrame]) -> None:
+        for f in frames:
+            if self.n == len(self.t):
+                grow = len(self.t)
+                self.t = np.concatenate([self.t, np.zeros(grow)])
+                self.features = np.concatenate([self.features, np.zeros((grow, FEATURES), np.float32)])
+                self.flags = np.concatenate([self.flags, np.zeros(grow, np.uint32)])
+            self.t[self.n], self.features[self.n], self.flags[self.n] = f.t_s, f.features, f.flags
+            self.n += 1
+
+    def done(self, filler: GapFiller) -> FrameTable:
+        n = self.n
+        return FrameTable(self.t[:n].copy(), self.features[:n].copy(), self.flags[:n].copy(), filler.dropped,
+                          filler.held)
 
 
 def frame_table(frames: Sequence[ModelFrame], filler: GapFiller) -> FrameTable:
