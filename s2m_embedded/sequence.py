@@ -47,6 +47,10 @@ class Motion:
     fps: float = FPS
     start: int = 0
     info: Dict[str, Any] = field(default_factory=dict)
+    # Set by the contact stage (contact.py): per frame the insoles' contact state, uint8 0/1 columns
+    # L heel, L toe, R heel, R toe [F, 4], and the stage's lock weight per foot (L, R) [F, 2], 0..1.
+    contact: Optional[np.ndarray] = None
+    lock: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         return len(self.root)
@@ -56,9 +60,11 @@ class Motion:
         parts = [p for p in parts if len(p)]
         if not parts:
             raise S2MError("no frames to concatenate")
+        extra = {k: np.concatenate([getattr(p, k) for p in parts]) for k in ("contact", "lock")
+                 if all(getattr(p, k) is not None for p in parts)}
         return Motion(*(np.concatenate([getattr(p, k) for p in parts]) for k in
                         ("global_joints", "root", "relative_joints", "poses_normalized")),
-                      fps=parts[0].fps, start=parts[0].start)
+                      fps=parts[0].fps, start=parts[0].start, **extra)
 
 
 @dataclass(frozen=True)
