@@ -1,0 +1,181 @@
+"""Bounded fuzzing of the parsers of untrusted files: the checkpoint reader, the bundle loader and the
+session-file reader. Each case is a mutation of a valid file (bytes flipped, cut, repeated; for the
+zip formats also the pickle, the `.npy` headers or the manifest mutated inside a well-formed zip); a
+case must load or be refused with the parser's own error, never crash or take more than 200 MB.
+
+S2M_FUZZ_CASES sets the number of cases per parser (default 120, for CI); S2M_FUZZ_SEED the seed.
+By hand: `S2M_FUZZ_CASES=5000 python3 -m pytest -q tests/hostile/test_fuzz.py`.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import random
+import zipfile
+from pathlib import Path
+from typing import Callable, List, Tuple
+
+import crafted
+import numpy as np
+import pytest
+from test_readers_bounded import run_under_limit
+
+CASES = int(os.environ.get("S2M_FUZZ_CASES", "120"))
+SEED = int(os.environ.get("S2M_FUZZ_SEED", "1"))
+INTERESTING = [0, 1, 0x7F, 0x80, 0xFF, 0x7FFFFFFF, 0xFFFFFFFF, 2**63 - 1]
+
+
+def mutate_bytes(rng: random.Random, data: bytes) -> bytes:
+    b = bytearray(data)
+    for _ in range(rng.randint(1, 4)):
+        op = rng.randrange(6)
+        at = rng.randrange(max(len(b), 1))
+        if op == 0 and b:
+            b[at] ^= 1 << rng.randrange(8)
+        elif op == 1 and b:
+            b[at] = rng.randrange(256)
+        elif op == 2:
+            del b[at:at + rng.randint(1, 16)]
+        elif op == 3:
+            b[at:at] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 16)))
+        elif op == 4:
+            n = rng.choice(INTERESTING)
+            b[at:at + 8] = n.to_bytes(8, "little")
+        else:
+            b = b[:at]
+    return bytes(b)
+
+
+def rezip(data: bytes, rng: random.Random, pick: Callable[[str], bool], mutate: Callable[[bytes], bytes]) -> bytes:
+    """The zip with one member (chosen by `pick`) mutated, written back as a well-formed zip."""
+    src = zipfile.ZipFile(io.BytesIO(data))
+    names = [n for n in src.namelist() if pick(n)] or src.namelist()
+    victim = rng.choice(names)
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w") as dst:
+        for info in src.infolist():
+            raw = src.read(info)
+            dst.writestr(info, mutate(raw) if info.filename == victim else raw)
+    return out.getvalue()
+
+
+def fuzz_files(folder: Path, seed_file: Path, suffix: str,
+               structured: Callable[[random.Random, bytes], bytes]) -> List[Tuple[str, Path]]:
+    folder.mkdir(parents=True)
+    rng = random.Random(SEED)
+    data = seed_file.read_bytes()
+    cases = []
+    for i in range(CASES):
+        mutated = structured(rng, data) if rng.random() < 0.7 else mutate_bytes(rng, data)
+        path = folder / f"case{i:05d}{suffix}"
+        path.write_bytes(mutated)
+        cases.append((f"case{i}", path))
+    return cases
+
+
+def assert_survived(report: dict) -> None:
+    bad = [r for r in report["results"] if r["outcome"] not in ("refused", "accepted")]
+    assert not bad, "\n".join(f"{r['path']}: {r['outcome']} {r['message']}" for r in bad[:10])
+    slow = [r for r in report["results"] if r["seconds"] > 10]
+    assert not slow, slow[:3]
+    assert (report["hwm_after_kb"] - report["rss_before_kb"]) / 1024 <= 200
+    outcomes = [r["outcome"] for r in report["results"]]
+    print(f"{len(outcomes)} cases: {outcomes.count('refused')} refused, {outcomes.count('accepted')} accepted")
+
+
+def test_fuzz_checkpoint_reader(tmp_path: Path) -> None:
+    seed = crafted.valid_checkpoint(tmp_path / "seed.pth")
+
+    def structured(rng: random.Random, data: bytes) -> bytes:
+        return rezip(data, rng, lambda n: n.endswith("data.pkl") or rng.random() < 0.3,
+                     lambda raw: mutate_bytes(rng, raw))
+    report = run_under_limit("checkpoint", fuzz_files(tmp_path / "f", seed, ".pth", structured), tmp_path)
+    assert_survived(report)
+
+
+def _small_bundle(path: Path) -> Path:
+    """The demo bundle's manifest over arrays cut to a few elements (shapes then mismatch, so mutated
+    cases exercise the checks; the unmutated file is refused for its shapes, which the parser reports)."""
+    members = crafted.demo_members()
+    small = {}
+    for name, raw in members.items():
+        if name == "__manifest__.npy":
+            small[name] = raw
+        else:
+            small[name] = crafted.npy_bytes("<f4", (2, 2), np.ones(4, np.float32).tobytes())
+    return crafted.write_npz(path, small)
+
+
+def test_fuzz_bundle_loader(tmp_path: Path) -> None:
+    seed = _small_bundle(tmp_path / "seed.s2m.npz")
+
+    def mutate_manifest(rng: random.Random, raw: bytes) -> bytes:
+        text = bytes(np.load(io.BytesIO(raw))).decode()
+        obj = json.loads(text)
+        keys = list(obj)
+        k = rng.choice(keys)
+        obj[k] = rng.choice([None, [], {}, -1, 2**70, "x", 1e308, [obj[k]], {"a": obj[k]}])
+        return crafted.manifest_member(obj) if rng.random() < 0.5 else mutate_bytes(rng, crafted.manifest_member(obj))
+
+    def structured(rng: random.Random, data: bytes) -> bytes:
+        if rng.random() < 0.5:
+            return rezip(data, rng, lambda n: n == "__manifest__.npy", lambda raw: mutate_manifest(rng, raw))
+        return rezip(data, rng, lambda n: True, lambda raw: mutate_bytes(rng, raw[:128]) + raw[128:])
+    report = run_under_limit("bundle", fuzz_files(tmp_path / "f", seed, ".s2m.npz", structured), tmp_path)
+    assert_survived(report)
+    report = run_under_limit("bundle", [("demo", crafted.DEMO_BUNDLE)], tmp_path)
+    assert report["results"][0]["outcome"] == "accepted"
+
+
+def _session_seed(path: Path) -> Path:
+    from firmware_bridge.samples import Sample
+    from s2m_embedded.session_file import SessionRecorder
+
+    rng = np.random.default_rng(0)
+    rec = SessionRecorder(path, {"Gain": "0.5", "Port": "/dev/ttyX"})
+    for i in range(300):
+        for side in "LR":
+            rec.add(Sample(side, i % 65536, 1_000_000 + i * 10_000 + (side == "R") * 3,
+                           pressure=rng.random(16, np.float32) * 10, acc=rng.standard_normal(3).astype(np.float32),
+                           gyro=rng.standard_normal(3).astype(np.float32), force=float(rng.random() * 400),
+                           cop=(rng.random(2, np.float32) - 0.5)))
+    return rec.close()
+
+
+def test_fuzz_session_file_reader(tmp_path: Path) -> None:
+    seed = _session_seed(tmp_path / "seed.txt")
+    report = run_under_limit("session", [("seed", seed)], tmp_path)
+    assert report["results"][0]["outcome"] == "accepted", report
+
+    def structured(rng: random.Random, data: bytes) -> bytes:
+        lines = data.split(b"\n")
+        for _ in range(rng.randint(1, 3)):
+            at = rng.randrange(len(lines))
+            op = rng.randrange(6)
+            if op == 0:
+                del lines[at]
+            elif op == 1:
+                lines.insert(at, lines[rng.randrange(len(lines))])
+            elif op == 2:
+                cells = lines[at].split(b"\t")
+                cells[rng.randrange(len(cells))] = rng.choice(
+                    [b"", b"nan", b"inf", b"-1e400", b"1e39", b"x", b"99999999999999999999", b"-0", b"\xff"])
+                lines[at] = b"\t".join(cells)
+            elif op == 3:
+                lines[at] = rng.choice([b"# s2m session: 2", b"# Gain: nan", b"# Gain: 1e999", b"# End: complete, 7",
+                                        b"# time", b"\t" * 60, b"# s2m session: 1"])
+            elif op == 4:
+                j = rng.randrange(len(lines))
+                lines[at], lines[j] = lines[j], lines[at]
+            else:
+                lines[at] = mutate_bytes(rng, lines[at])
+        return b"\n".join(lines)
+    report = run_under_limit("session", fuzz_files(tmp_path / "f", seed, ".txt", structured), tmp_path)
+    assert_survived(report)
+
+
+@pytest.fixture(autouse=True)
+def _quiet_numpy():
+    with np.errstate(all="ignore"):
+        yield
