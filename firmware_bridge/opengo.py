@@ -575,7 +575,8 @@ def _kept_blocks(backing: _Backing, want_extra: bool) -> Iterator[RowBlock]:
                 break
             continue
         table = chunk.table[lo:hi]
-        raw = table[:, 1:].astype(np.float32)
+        with np.errstate(over="ignore"):  # a value beyond float32 becomes inf and so counts as missing
+            raw = table[:, 1:].astype(np.float32)
         valid = _side_valid(raw)
         keep = slice(None) if backing.fill != "drop" else valid.all(axis=1)
         t_s, raw, valid = table[keep, 0], raw[keep], valid[keep]
@@ -619,7 +620,8 @@ class _Scan:
         values, counts = np.unique(np.round(steps * 1e6).astype(np.int64), return_counts=True)
         for v, c in zip(values.tolist(), counts.tolist()):
             self.steps_us[v] = self.steps_us.get(v, 0) + c
-        features = chunk.table[:, 1:].astype(np.float32)
+        with np.errstate(over="ignore"):  # a value beyond float32 becomes inf and so counts as missing
+            features = chunk.table[:, 1:].astype(np.float32)
         valid = _side_valid(features)
         both = valid.all(axis=1)
         if self.rows == 0:

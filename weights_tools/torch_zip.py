@@ -23,6 +23,7 @@ import math
 import os
 import pickle
 import pickletools
+import warnings
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -264,11 +265,15 @@ def _load(f: Any, where: str) -> Any:
         if len(data) > MAX_PICKLE_BYTES:
             raise WeightsError(f"{where}: data.pkl longer than its zip entry says")
         try:
-            _check_pickle(data)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)  # the STRING opcode's escapes, when crafted
+                _check_pickle(data)
         except ValueError as e:  # an unknown opcode, or an argument that runs past the end
             raise WeightsError(f"{where}: corrupt pickle in checkpoint ({str(e)[:100]})") from None
         budget = min(MAX_STORAGE_BYTES, max(MAX_INFLATION * size, 1 << 20))
-        obj = _RestrictedUnpickler(io.BytesIO(data), zf, top, order, where, budget).load()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            obj = _RestrictedUnpickler(io.BytesIO(data), zf, top, order, where, budget).load()
     if isinstance(obj, dict):
         if not all(isinstance(k, str) for k in obj):
             raise WeightsError(f"{where}: a state dict whose keys are not all names")

@@ -95,20 +95,24 @@ def test_fuzz_checkpoint_reader(tmp_path: Path) -> None:
 
 
 def _small_bundle(path: Path) -> Path:
-    """The demo bundle's manifest over arrays cut to a few elements (shapes then mismatch, so mutated
-    cases exercise the checks; the unmutated file is refused for its shapes, which the parser reports)."""
-    members = crafted.demo_members()
-    small = {}
-    for name, raw in members.items():
-        if name == "__manifest__.npy":
-            small[name] = raw
-        else:
-            small[name] = crafted.npy_bytes("<f4", (2, 2), np.ones(4, np.float32).tobytes())
-    return crafted.write_npz(path, small)
+    """A valid bundle of a tiny config (d 8, one layer, W 2, T 2): 8 KB, so each case is cheap."""
+    from s2m_embedded import bundle
+
+    config = {**crafted.AUTHORS_CONFIG, "hidden_dim": 8, "num_layers": 1, "transformer_n_heads": 2,
+              "transformer_d_ff": 8, "input_T": 2, "diffusion_T": 2}
+    rng = np.random.default_rng(0)
+    arrays = {net: {k: rng.standard_normal(s).astype(np.float32) for k, s in shapes.items()}
+              for net, shapes in bundle.expected_shapes(config).items()}
+    norm = {k: ([0.0] * n if "mean" in k else [1.0] * n) for k, n in bundle.NORMALIZER_FIELDS.items()}
+    bundle.write(path, {"config": config, "normalizer": {**norm, "id": 3}, "normalizer_id": 3,
+                        "sources": {"model.pth": {"sha256": "0" * 64, "bytes": 1}}}, arrays)
+    return path
 
 
 def test_fuzz_bundle_loader(tmp_path: Path) -> None:
     seed = _small_bundle(tmp_path / "seed.s2m.npz")
+    report = run_under_limit("bundle", [("seed", seed), ("demo", crafted.DEMO_BUNDLE)], tmp_path)
+    assert [r["outcome"] for r in report["results"]] == ["accepted", "accepted"], report
 
     def mutate_manifest(rng: random.Random, raw: bytes) -> bytes:
         text = bytes(np.load(io.BytesIO(raw))).decode()
@@ -124,8 +128,6 @@ def test_fuzz_bundle_loader(tmp_path: Path) -> None:
         return rezip(data, rng, lambda n: True, lambda raw: mutate_bytes(rng, raw[:128]) + raw[128:])
     report = run_under_limit("bundle", fuzz_files(tmp_path / "f", seed, ".s2m.npz", structured), tmp_path)
     assert_survived(report)
-    report = run_under_limit("bundle", [("demo", crafted.DEMO_BUNDLE)], tmp_path)
-    assert report["results"][0]["outcome"] == "accepted"
 
 
 def _session_seed(path: Path) -> Path:
