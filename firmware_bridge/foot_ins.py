@@ -5,8 +5,10 @@ w_n (deg/s) in the insole's IMU frame, and the foot's stances from `gait_events`
 
 Axes (checked on the shared OpenGo walks): at rest both insoles read about (-0.19, 0.05, 0.97) g,
 so IMU z is up out of the sole and x runs along the insole, pitched toe-down by the shoe's
-heel drop; at push-off both feet read w_y ~ +350 deg/s (toe-down pitch), and a heel strike
-jolts a_x. The left insole is a mirror image (REFERENCE §1): its local y is negated, and with it
+heel drop; at push-off both feet read w_y ~ +350 deg/s (toe-down pitch), through swing w_y
+averages -110 to -140 deg/s on both feet (toes coming up), and a heel strike jolts a_z to ~2 g
+with a_x < 0 (the foot braking). Pitch rates of the same sign on both feet are what a mirror
+image gives. The left insole is a mirror image (REFERENCE §1): its local y is negated, and with it
 the angular rate's x and z (an axial vector under a mirror), which makes both local frames
 right-handed (the same convention as `imu_frame`):
     left:  a = (a_x, -a_y, a_z),  w = (-w_x, w_y, -w_z);   right: unchanged;  w in rad/s.
