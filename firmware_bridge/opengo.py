@@ -107,6 +107,7 @@ class _Backing:
     count: int  # rows kept
     fill: str
     t_first: float  # time of the first kept row
+    t_last: float  # time of the last kept row
     first_real: List[Optional[np.ndarray]]  # per side, its first real sample's 25 features
     stamp: Tuple[int, int]  # (size, mtime_ns) when read: a changed file is refused
 
@@ -176,6 +177,11 @@ class Recording:
     def t_first(self) -> float:
         """Time of the first row (s)."""
         return float(self._t_s[0]) if self._t_s is not None else self._backing.t_first  # type: ignore
+
+    @property
+    def t_last(self) -> float:
+        """Time of the last row (s)."""
+        return float(self._t_s[-1]) if self._t_s is not None else self._backing.t_last  # type: ignore
 
     def blocks(self, extra: bool = False) -> Iterator[RowBlock]:
         """The kept rows in time order, a block at a time (from the file unless already loaded)."""
@@ -600,6 +606,7 @@ class _Scan:
     last_both: Optional[int] = None
     t_first_row: float = math.nan
     t_first_both: float = math.nan
+    t_last_both: float = math.nan
     t_previous: Optional[float] = None
     steps_us: Dict[int, int] = field(default_factory=dict)  # time step (µs) -> count
     first_real: List[Optional[np.ndarray]] = field(default_factory=lambda: [None, None])
@@ -632,6 +639,7 @@ class _Scan:
                 self.first_both = self.rows + int(rows[0])
                 self.t_first_both = float(t[rows[0]])
             self.last_both = self.rows + int(rows[-1])
+            self.t_last_both = float(t[rows[-1]])
         for col, side in enumerate(SIDES):
             if self.first_real[col] is None and valid[:, col].any():
                 off = side_offset(side)
@@ -683,15 +691,15 @@ def read_opengo(path: Union[str, Path], fill: str = "duplicate", trim: bool = Tr
         if scan.first_both is None or scan.last_both is None:
             raise BridgeError(f"{path}: no row has samples of both insoles, so trimming leaves nothing: "
                               "pass trim=False to read it anyway")
-        t_first = scan.t_first_both
+        t_first, t_last = scan.t_first_both, scan.t_last_both
     else:
-        t_first = scan.t_first_row
+        t_first, t_last = scan.t_first_row, float(scan.t_previous)  # type: ignore[arg-type]
     first, last = (scan.first_both, scan.last_both) if trim else (0, scan.rows - 1)
     count = scan.both if fill == "drop" else last - first + 1  # type: ignore[operator]
     if count < 2:
         raise BridgeError(f"{path}: fewer than two usable rows (fill={fill!r}, trim={trim}): nothing to read")
     backing = _Backing(path, layout, end_offset, int(first), int(last), int(count), fill,  # type: ignore[arg-type]
-                       t_first, scan.first_real, stamp)
+                       t_first, t_last, scan.first_real, stamp)
     return Recording(meta=meta, rate_hz=rate, source=str(path), events=scan.events, backing=backing,
                      extra=None)
 

@@ -1,7 +1,11 @@
 """`s2m simulate`: a simulated insole device on a pseudo-terminal, replaying a recording as protocol frames.
 
     s2m simulate RECORDING [--speed X] [--faults SPEC] [--synthetic SECONDS] [--link PATH] [--loop]
+    s2m simulate RECORDING --udp HOST:PORT [--speed X] [--columns FILE] [--unit ms]
     python -m firmware_bridge.simulator ...
+
+With --udp it sends the recording as the network stream of Moticon's software instead (one UDP
+datagram of text values per device tick, firmware_bridge/net_source.py), at the recording's pace.
 
 The device path is printed to stdout (first line, flushed); after each replug (fault `unplug`)
 the new path is printed on a line of its own, and `--link PATH` keeps a symlink pointing at the
@@ -30,12 +34,13 @@ import os
 import random
 import select
 import signal
+import socket
 import sys
 import termios
 import time
 import tty
 from dataclasses import dataclass, field
-from typing import Dict, Iterator, List, Optional, Sequence, TextIO, Tuple
+from typing import Callable, Dict, Iterable, Iterator, List, Optional, Sequence, TextIO, Tuple, Union
 
 from .errors import BridgeError
 from .protocol import encode
@@ -248,22 +253,48 @@ class PtyPort:
             os.close(fd)
 
 
-def load_samples(recording: Optional[str], synthetic_s: Optional[float], seed: int) -> List[Sample]:
+class SampleFeed:
+    """The samples to replay, in time order, iterable again for every lap: a recording is read
+    from its file each time (memory independent of its length), a synthetic walk is a list."""
+
+    def __init__(self, make: Callable[[], Iterator[Sample]], t_first_us: int, t_last_us: int, period_us: int,
+                 nonempty: bool = True) -> None:
+        self._make = make
+        self.t_first_us, self.t_last_us, self.period_us = t_first_us, t_last_us, period_us
+        self.nonempty = nonempty
+
+    @staticmethod
+    def of_list(samples: Sequence[Sample]) -> SampleFeed:
+        if not samples:
+            return SampleFeed(lambda: iter(()), 0, 0, 10_000, nonempty=False)
+        return SampleFeed(lambda: iter(samples), min(s.t_us for s in samples), max(s.t_us for s in samples),
+                          device_period_us(samples))
+
+    def __iter__(self) -> Iterator[Sample]:
+        return self._make()
+
+    def __bool__(self) -> bool:
+        return self.nonempty
+
+
+def load_samples(recording: Optional[str], synthetic_s: Optional[float], seed: int) -> SampleFeed:
     """The samples to replay, in time order: a recording file, or a synthetic walk."""
     if synthetic_s is not None:
         from . import synthetic
 
         if not synthetic_s > 0:
             raise BridgeError(f"--synthetic: duration must be > 0 seconds, got {synthetic_s}")
-        return list(synthetic.make_clip(duration_s=synthetic_s, seed=seed).samples())
+        return SampleFeed.of_list(list(synthetic.make_clip(duration_s=synthetic_s, seed=seed).samples()))
     if not recording:
         raise BridgeError("simulate: give a RECORDING file (Moticon OpenGo export) or --synthetic SECONDS")
     from .opengo import read_opengo
 
-    return list(read_opengo(recording).samples())
+    rec = read_opengo(recording)
+    return SampleFeed(rec.samples, int(round(rec.t_first * 1e6)), int(round(rec.t_last * 1e6)),
+                      int(round(1e6 / rec.rate_hz)))
 
 
-def device_period_us(samples: Sequence[Sample]) -> int:
+def device_period_us(samples: Iterable[Sample]) -> int:
     """The device's sample period: the most common time step between two samples of one side."""
     steps: Dict[int, int] = {}
     last: Dict[str, int] = {}
@@ -275,27 +306,77 @@ def device_period_us(samples: Sequence[Sample]) -> int:
     return max(steps, key=lambda k: steps[k]) if steps else 10_000
 
 
-def schedule(samples: Sequence[Sample], loop: bool) -> Iterator[Tuple[int, Sample]]:
+def schedule(samples: Union[SampleFeed, Sequence[Sample]], loop: bool) -> Iterator[Tuple[int, Sample]]:
     """(device time µs from the first sample, sample to send), forever when `loop`.
 
     Each lap continues the device clock and sequence numbers one period after the previous lap.
     """
-    if not samples:
+    feed = samples if isinstance(samples, SampleFeed) else SampleFeed.of_list(samples)
+    if not feed:
         return
-    t_first = min(s.t_us for s in samples)
-    t_last = max(s.t_us for s in samples)
-    period = device_period_us(samples)
+    t_first, t_last, period = feed.t_first_us, feed.t_last_us, feed.period_us
     ticks = round((t_last - t_first) / period) + 1  # sequence numbers one lap uses
     lap = 0
     while True:
         shift = lap * ticks * period
-        for s in samples:
+        for s in feed:
             seq = (s.seq + lap * ticks) & 0xFFFF
             yield s.t_us - t_first + shift, Sample(s.side, seq, s.t_us + shift, s.pressure, s.acc, s.gyro,
                                                    s.force, s.cop)
         lap += 1
         if not loop:
             return
+
+
+def records(samples: Iterable[Tuple[int, Sample]]) -> Iterator[Tuple[int, int, Dict[str, Sample]]]:
+    """Scheduled samples grouped into network records: (time from the first µs, device time µs,
+    side -> sample) for each device time (samples arrive in time order, both sides of a tick together)."""
+    group: Dict[str, Sample] = {}
+    current: Optional[Tuple[int, int]] = None
+    for at_us, sample in samples:
+        if current is not None and (sample.t_us != current[1] or sample.side in group):
+            yield current[0], current[1], group
+            group = {}
+        if not group:
+            current = (at_us, sample.t_us)
+        group[sample.side] = sample
+    if group and current is not None:
+        yield current[0], current[1], group
+
+
+def send_network(samples: SampleFeed, target: str, speed: float, loop: bool, columns: Optional[object] = None,
+                 unit_us: float = 1e3) -> int:
+    """Send the samples as the network stream (`net_source`): UDP datagrams to HOST:PORT, one
+    record each, at `speed` x real time (0: as fast as possible). Returns the records sent."""
+    from .net_source import DEFAULT_MAP
+
+    host, port = _host_port(target)
+    column_map = columns or DEFAULT_MAP
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sent = 0
+    with socket.socket(family, socket.SOCK_DGRAM) as sock:
+        wall0 = time.monotonic()
+        for at_us, t_us, group in records(schedule(samples, loop)):
+            if speed > 0:
+                delay = wall0 + at_us / 1e6 / speed - time.monotonic()
+                if delay > 0.001:
+                    time.sleep(delay)
+            left, right = (group[s].features() if s in group else None for s in SIDES)
+            line = column_map.format(t_us, left, right, unit_us)  # type: ignore[attr-defined]
+            try:
+                sock.sendto(line.encode("ascii") + b"\n", (host, port))
+            except OSError as e:
+                raise BridgeError(f"--udp {target}: cannot send ({e.strerror or e})") from None
+            sent += 1
+    return sent
+
+
+def _host_port(target: str) -> Tuple[str, int]:
+    host, sep, port = target.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise BridgeError(f"--udp {target!r}: expected HOST:PORT, e.g. 127.0.0.1:8888")
+    return host, int(port)
 
 
 @dataclass
@@ -366,6 +447,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--link", metavar="PATH", help="keep a symlink at PATH to the current device")
     parser.add_argument("--split", action="store_true", help="one port per insole (left, then right)")
     parser.add_argument("--loop", action="store_true", help="replay forever (until Ctrl-C)")
+    parser.add_argument("--udp", metavar="HOST:PORT",
+                        help="send the network stream of Moticon's software instead (UDP datagrams of text "
+                             "records, as `s2m run --source udp://...` reads; see firmware_bridge/MOTICON.md)")
+    parser.add_argument("--columns", metavar="FILE", help="with --udp: column map of the records (default: MOTICON.md)")
+    parser.add_argument("--unit", choices=("s", "ms", "us"), default="ms",
+                        help="with --udp: unit of the timestamps sent (default ms)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -375,6 +462,10 @@ def run(args: argparse.Namespace) -> int:
     samples = load_samples(args.recording, args.synthetic, args.seed)
     if not samples:
         raise BridgeError(f"simulate: {args.recording or 'synthetic walk'} holds no samples to replay")
+    if args.udp:
+        return _run_network(args, samples)
+    if args.columns:
+        raise BridgeError("simulate: --columns applies to --udp only")
     if args.split:
         ports = {side: PtyPort(f"{args.link}-{side}" if args.link else None, sys.stdout) for side in SIDES}
     else:
@@ -392,6 +483,22 @@ def run(args: argparse.Namespace) -> int:
         for port in ports.values():
             port.unplug()
         signal.signal(signal.SIGTERM, previous)
+    return 0
+
+
+def _run_network(args: argparse.Namespace, samples: SampleFeed) -> int:
+    from .net_source import ColumnMap
+
+    if args.faults or args.split or args.link:
+        raise BridgeError("simulate --udp: --faults, --split and --link apply to the serial device only")
+    columns = ColumnMap.load(args.columns) if args.columns else None
+    unit_us = {"s": 1e6, "ms": 1e3, "us": 1.0}[args.unit]
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        sent = send_network(samples, args.udp, args.speed, args.loop, columns, unit_us)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    print(f"simulate: sent {sent} records to udp://{args.udp}", file=sys.stderr)
     return 0
 
 
