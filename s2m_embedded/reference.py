@@ -5,8 +5,8 @@ A few pure functions over a bundle's arrays (`bundle.read`), under the authors' 
 conditioning, `arrays["model_trans"]` the displacement predictor. Nothing is folded, transposed
 ahead or cached: every function reads the weights as the checkpoint stores them (Linear weights
 [out, in]) and computes every row; softmax is natural-base, LayerNorm the plain two-pass one,
-GELU the exact erf form. One thread, float32 like the runtime. Slow by design (about 0.1 s per
-denoising step at the authors' size): it is for reading and for tests, not for use.
+GELU the exact erf form. One thread, float32 like the runtime. Slow by design (a few tenths of a
+second per denoising step at the authors' size): it is for reading and for tests, not for use.
 
 Shapes: B windows, W frames per window, N = 3W pose tokens (left leg, right leg, body, W each),
 d hidden size, H self-attention heads (`transformer_n_heads`), e = d / H, 8 cross-attention
@@ -260,7 +260,9 @@ def reconstruct_reference(manifest: Dict[str, Any], arrays: Arrays, insole_raw: 
         noise = SeededNoise(seed, (W, 63))
     if isinstance(noise, np.ndarray):
         draws = noise
-        noise = lambda window, k: draws[window * (S + 1) + k]  # noqa: E731
+
+        def noise(window: int, k: int) -> np.ndarray:  # S + 1 draws per window, window after window
+            return draws[window * (S + 1) + k]
     raw = np.asarray(insole_raw, F32)
     c_norm = ((raw - norm["insoles_mean"]) / norm["insoles_std"]).astype(F32)  # [F, 50]
     previous = np.empty((S, W, 63), F32)  # the previous window's x at each level, after inpainting
