@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import warnings
 from typing import Optional, Sequence
 
 # subcommand -> (module, one-line help). Modules are imported only when their command runs,
@@ -53,6 +54,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                 print(f"s2m {name}: not available in this install ({e})", file=sys.stderr)
                 return 2
     args = parser.parse_args(argv)
+    if not debug:
+        # Outputs are checked for finiteness where they are made (a non-finite window stops the
+        # session with one line), so numpy's overflow warnings on the way would only be noise.
+        warnings.filterwarnings("ignore", category=RuntimeWarning)
     if args.command is None:
         parser.print_help()
         return 2

@@ -150,7 +150,7 @@ def jsonl_lines(joints: np.ndarray, root: np.ndarray, flags: np.ndarray, t: np.n
                                   "joints": ji}
         if first_frame + i in at:
             record["events"] = at[first_frame + i]
-        lines.append(json.dumps(record, separators=(",", ":")) + "\n")
+        lines.append(json.dumps(record, separators=(",", ":"), allow_nan=False) + "\n")  # never a bare NaN
     return lines
 
 

@@ -67,6 +67,22 @@ class Motion:
                       fps=parts[0].fps, start=parts[0].start, **extra)
 
 
+class NonFiniteOutput(S2MError):
+    """A window's poses came out NaN or Inf (a model that overflows on this input): the session stops."""
+
+
+def check_window_output(motion: Motion, window: int) -> None:
+    """Refuse a window whose poses are not all finite, naming the window and its frames."""
+    for name in ("global_joints", "root", "poses_normalized"):
+        a = getattr(motion, name)
+        if not np.isfinite(a).all():
+            bad = int(np.argwhere(~np.isfinite(a.reshape(len(a), -1)))[0][0])
+            raise NonFiniteOutput(
+                f"window {window} (frames {motion.start}-{motion.start + len(motion) - 1}) came out NaN or Inf "
+                f"at frame {motion.start + bad} ({name}): the model overflows on this input (weights or normalizer "
+                "out of range?); stopped, no output was completed")
+
+
 @dataclass(frozen=True)
 class WindowPlan:
     """One window: its first frame, how many leading frames are inpainted from the previous
@@ -212,6 +228,11 @@ def _to_motion(model: Model, disp: np.ndarray, x0: np.ndarray, root0: np.ndarray
     return Motion(joints, root, rel, norm, start=start)
 
 
+def _slice(m: Motion, a: int, b: int) -> Motion:
+    return Motion(m.global_joints[a:b], m.root[a:b], m.relative_joints[a:b], m.poses_normalized[a:b],
+                  start=m.start + a)
+
+
 def _check_insole(insole_raw: np.ndarray, where: str = "insole") -> np.ndarray:
     a = np.asarray(insole_raw, F32)
     if a.ndim != 2 or a.shape[1] != 50:
@@ -293,6 +314,11 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
     disp = np.concatenate([disp_all[p.index, p.emit_from:] for p in plans])
     pose = np.concatenate([x0_all[p.index, p.emit_from:] for p in plans])
     motion = _to_motion(model, disp, pose, np.zeros(3, F32), 0, vertical_th)
+    at = 0
+    for p in plans:  # each window's emitted frames, in order
+        n = W - p.emit_from
+        check_window_output(_slice(motion, at, at + n), p.index)
+        at += n
     motion.info = {"frames": len(raw), "windows": len(plans), "steps": core.steps, "sampler": sampler, "w": w}
     return motion
 
@@ -369,6 +395,7 @@ class Reconstructor:
             self._core.noise.forget(plan.index)
         m = _to_motion(self.model, disp[0, plan.emit_from:], x0[0, plan.emit_from:], self._root,
                        self._emitted, self.vertical_th)
+        check_window_output(m, plan.index)
         self._root = m.root[-1].copy()
         self._emitted += len(m)
         self._windows += 1
