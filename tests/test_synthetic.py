@@ -7,10 +7,9 @@ from typing import List, Tuple
 import numpy as np
 import pytest
 
-from firmware_bridge import gait
 from firmware_bridge.errors import BridgeError
 from firmware_bridge.samples import FEATURES_PER_SIDE, Sample
-from firmware_bridge.synthetic import CELL_AREA, dataset_seed, make_clip, make_dataset
+from firmware_bridge.synthetic import CELL_AREA, dataset_seed, gait, make_clip, make_dataset
 
 G = 9.81
 ACC = {"L": slice(16, 19), "R": slice(41, 44)}

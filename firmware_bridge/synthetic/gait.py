@@ -21,7 +21,7 @@ from typing import Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from .errors import BridgeError
+from ..errors import BridgeError
 
 GRAVITY = 9.81  # m/s²
 GRID_HZ = 300  # internal rate: 100 Hz and 30 Hz are exact decimations of it
@@ -644,7 +644,7 @@ def _two_bone_ik(
 
 
 @dataclass
-class Motion:
+class GaitMotion:
     """Everything the sensor model needs, on the internal grid."""
 
     t: np.ndarray  # [T] s
@@ -737,7 +737,7 @@ def _legs(joints: np.ndarray, body: Body, feet: Sequence[FootTrack], yaw_pelvis:
 
 def make_motion(
     segments: Sequence[Segment], duration_s: float, body: Body, rng: np.random.Generator
-) -> Motion:
+) -> GaitMotion:
     """Full-body motion for a segment schedule (internal grid, clip time 0 at index LEAD_S*GRID_HZ)."""
     c = make_controls(segments, duration_s, heading0=float(rng.uniform(-np.pi, np.pi)))
     g = gait_params(c, body)
@@ -766,7 +766,7 @@ def make_motion(
     joints[:, 0] = root
     _upper_body(joints, c, body, yaw_pelvis, swing, in_gait)
     _legs(joints, body, feet, yaw_pelvis)
-    return Motion(
+    return GaitMotion(
         t=c.t, label=c.label, joints=joints,
         foot_rot=np.stack([feet[0].rot, feet[1].rot], 1),
         contact=np.stack([feet[0].contact, feet[1].contact], 1),

@@ -1,4 +1,4 @@
-"""Synthetic insole recordings with ground truth: procedural motion (gait.py) + a sensor model.
+"""Synthetic insole recordings with ground truth: procedural motion (synthetic.gait) + a sensor model.
 
 `make_clip` returns one person's motion at 100 Hz (device rate) and 30 Hz (model rate) with the
 insole readings it would produce; `make_dataset` cuts many clips into training windows;
@@ -25,9 +25,9 @@ from typing import Iterator, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from ..errors import BridgeError
+from ..samples import ACC, COP, FEATURES, FEATURES_PER_SIDE, FORCE, GYRO, PRESSURE, SIDES, Sample
 from . import gait
-from .errors import BridgeError
-from .samples import ACC, COP, FEATURES, FEATURES_PER_SIDE, FORCE, GYRO, PRESSURE, SIDES, Sample
 
 DEVICE_HZ = 100
 MODEL_HZ = 30
@@ -166,7 +166,7 @@ def _quantise(x: np.ndarray, step: float) -> np.ndarray:
     return np.round(x / step) * step
 
 
-def _sensor_frames(motion: gait.Motion, rng: np.random.Generator, n100: int, noise: bool) -> dict:
+def _sensor_frames(motion: gait.GaitMotion, rng: np.random.Generator, n100: int, noise: bool) -> dict:
     """Insole readings at the 100 Hz sample times (and one sample either side for derivatives)."""
     i0 = gait.LEAD_S * gait.GRID_HZ
     idx = i0 + _DECIM_100 * np.arange(-1, n100 + 1)  # samples -1 .. N

@@ -1,0 +1,10 @@
+"""Synthetic insole recordings with ground truth, for demos, training and tests without hardware.
+
+`gait` makes procedural full-body locomotion; `clips` puts a sensor model under its feet and
+returns what two insoles would have reported, with the poses that produced it.
+"""
+from . import gait
+from .clips import CELL_AREA, DEVICE_HZ, MODEL_HZ, SyntheticClip, dataset_seed, make_clip, make_dataset
+
+__all__ = ["CELL_AREA", "DEVICE_HZ", "MODEL_HZ", "SyntheticClip", "dataset_seed", "gait", "make_clip",
+           "make_dataset"]
