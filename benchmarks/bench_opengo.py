@@ -24,7 +24,7 @@ from opengo_files import tile_export  # noqa: E402
 PROBES = {
     "read": "n = sum(len(b.t_s) for b in rec.blocks())",
     "samples": "n = sum(1 for _ in rec.samples())",
-    "frames": "from s2m_embedded.session_file import session_frames\nn = len(session_frames(rec.samples()))",
+    "frames": "from firmware_bridge.frames import stream_frames\nn = len(stream_frames(rec.samples()))",
 }
 
 

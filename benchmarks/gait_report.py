@@ -28,11 +28,11 @@ from typing import Dict, List
 
 import numpy as np
 
+from firmware_bridge.features import SIDES
 from firmware_bridge.gait_report import GaitReport, InsoleSeries, analyse, series_from_recording
 from firmware_bridge.gait_truth import compare
 from firmware_bridge.imu_frame import to_world_frame
 from firmware_bridge.opengo import read_opengo
-from firmware_bridge.samples import SIDES
 from firmware_bridge.synthetic import make_clip
 
 EVENT_TARGET_MS = 20.0

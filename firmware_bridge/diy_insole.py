@@ -27,9 +27,10 @@ from typing import Callable, Iterator, List, Optional, Sequence, Union
 import numpy as np
 
 from .errors import BridgeError
+from .features import SIDES
 from .i2c_ads1115 import ADS1115, CHANNELS, I2CBus
 from .i2c_imu import LSM6DS3, MPU6050, ImuReading
-from .samples import SIDES, Sample
+from .samples import Sample
 
 CELLS = 16
 # cm², cells 1..16: force / pressure of the shared OpenGo exports (least squares, 0.3 N rms residual).

@@ -45,7 +45,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 
 from .errors import BridgeError
-from .samples import SIDES
+from .features import SIDES
 
 ON_FRAC = 0.15
 OFF_FRAC = 0.03

@@ -21,10 +21,11 @@ from typing import Dict, Iterable, List, Optional
 import numpy as np
 
 from .errors import BridgeError
+from .features import ACC, FEATURES_PER_SIDE, FORCE, GYRO, SIDES, side_offset
 from .foot_ins import FootTrack, foot_ins
 from .gait_events import MAX_STRIDE_S, EventConfig, GaitEvents, detect_events, gait_timing
 from .opengo import Recording
-from .samples import ACC, FEATURES_PER_SIDE, FORCE, GYRO, SIDES, Sample, side_offset
+from .samples import Sample
 
 MAX_PAUSE_S = 1.0
 

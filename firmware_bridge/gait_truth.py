@@ -14,8 +14,8 @@ from typing import Dict, List
 
 import numpy as np
 
+from .features import SIDES
 from .gait_report import GaitReport
-from .samples import SIDES
 
 MATCH_S = 0.1
 

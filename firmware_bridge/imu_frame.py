@@ -38,7 +38,8 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 import numpy as np
 
 from .errors import BridgeError
-from .samples import ACC, FEATURES, FEATURES_PER_SIDE, GYRO, SIDES, Sample, side_offset
+from .features import ACC, FEATURES, FEATURES_PER_SIDE, GYRO, SIDES, side_offset
+from .samples import Sample
 
 Quat = Tuple[float, float, float, float]  # (w, x, y, z), rotates IMU (local) -> world
 Vec = Tuple[float, float, float]

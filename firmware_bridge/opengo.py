@@ -40,9 +40,10 @@ from typing import Callable, Dict, Iterator, List, NamedTuple, Optional, Tuple, 
 import numpy as np
 
 from .errors import BridgeError
+from .features import ACC, COP, FEATURES, FEATURES_PER_SIDE, FORCE, GYRO, PRESSURE, SIDES, side_offset
 from .imu_frame import DEFAULT_CALIBRATION_S, DEFAULT_GAIN, samples_to_world
 from .resample import SEQ_MODULO, Resampled, SideSeries, resample_samples, resample_series
-from .samples import ACC, COP, FEATURES, FEATURES_PER_SIDE, FORCE, GYRO, PRESSURE, SIDES, Sample, side_offset
+from .samples import Sample
 
 FILL_POLICIES = ("duplicate", "drop", "keep")
 _SIDE_WORDS = {"L": "left", "R": "right"}

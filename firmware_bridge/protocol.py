@@ -35,7 +35,8 @@ from typing import List
 import numpy as np
 
 from .errors import BridgeError
-from .samples import SIDES, Sample
+from .features import SIDES
+from .samples import Sample
 
 VERSION = 1
 DELIMITER = 0x00

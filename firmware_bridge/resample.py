@@ -32,7 +32,8 @@ from typing import Dict, Iterable, List, NamedTuple, Optional, Tuple, Union
 import numpy as np
 
 from .errors import BridgeError
-from .samples import FEATURES, FEATURES_PER_SIDE, SIDES, Sample, side_offset
+from .features import FEATURES, FEATURES_PER_SIDE, SIDES, side_offset
+from .samples import Sample
 
 SEQ_MODULO = 1 << 16  # the device's sequence counter is 16-bit
 
@@ -43,6 +44,12 @@ class Flag(enum.IntEnum):
     VALID = 0  # interpolated between two consecutive device samples (or exactly one)
     FILLED = 1  # across a short gap (lost samples), or held at a recording's edge
     MISSING = 2  # no data within max_gap_s: features are NaN
+
+
+# Pose flags from the input (bits of the ring records' and the pose files' `flags`): the frame
+# had a side interpolated across lost samples, or a silent side's last features held.
+FLAG_INPUT_FILLED = 1
+FLAG_INPUT_HELD = 2
 
 
 class Gap(NamedTuple):

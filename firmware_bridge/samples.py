@@ -1,7 +1,6 @@
-"""One insole at one instant (`Sample`), and the layout of the model's 50-feature frame.
+"""One insole at one instant (`Sample`).
 
-Data flow: bytes -> Sample (this module's type) -> 30 Hz feature frames [F, 50] -> model.
-The frame layout is REFERENCE §1: left insole features 0..24, right insole 25..49.
+Data flow: bytes -> Sample (this module's type) -> 30 Hz feature frames [F, 50] (features.py) -> model.
 """
 from __future__ import annotations
 
@@ -9,21 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-SIDES = ("L", "R")
-FEATURES_PER_SIDE = 25
-FEATURES = 2 * FEATURES_PER_SIDE
-
-# Offsets inside one side's 25 features.
-PRESSURE = slice(0, 16)  # N/cm², cells 1..16 (1..8 heel/mid-foot, 9..16 fore-foot)
-ACC = slice(16, 19)  # g (IMU frame in raw frames, world frame gravity-removed for the model)
-GYRO = slice(19, 22)  # deg/s, IMU frame
-FORCE = 22  # N
-COP = slice(23, 25)  # fraction of insole size, -0.5..0.5
-
-
-def side_offset(side: str) -> int:
-    """First feature index of `side` ("L" or "R") in a 50-feature frame."""
-    return 0 if side == "L" else FEATURES_PER_SIDE
+from .features import ACC, COP, FEATURES_PER_SIDE, FORCE, GYRO, PRESSURE
 
 
 @dataclass

@@ -32,9 +32,10 @@ from typing import Callable, Deque, Dict, Iterator, List, Optional, Sequence, Tu
 import serial
 
 from .errors import BridgeError
+from .features import SIDES
 from .protocol import Decoder, DecoderStats
 from .resample import Frame, FrameAssembler
-from .samples import SIDES, Sample
+from .samples import Sample
 
 SEQ_MODULO = 1 << 16
 SEQ_HALF = SEQ_MODULO // 2

@@ -43,8 +43,9 @@ from dataclasses import dataclass, field
 from typing import Callable, Dict, Iterable, Iterator, List, Optional, Sequence, TextIO, Tuple, Union
 
 from .errors import BridgeError
+from .features import SIDES
 from .protocol import encode
-from .samples import SIDES, Sample
+from .samples import Sample
 
 HOST_SETTLE_S = 0.05  # after a host opens the port: pyserial flushes its input right after open()
 WRITE_STALL_S = 2.0  # a host that reads nothing for this long loses the frame

@@ -9,6 +9,8 @@ from typing import Any, Iterator
 
 from .errors import S2MError
 
+PARTIAL_SUFFIX = ".partial"  # a file being written, not yet complete
+
 
 @contextlib.contextmanager
 def atomic_file(path: str | Path, mode: str = "wb", what: str = "file") -> Iterator[Any]:

@@ -38,6 +38,8 @@ from typing import Any, Dict, List, Tuple
 
 import numpy as np
 
+from firmware_bridge.features import CONDITION_COMPONENTS, FEATURES
+
 from . import bounded
 from .atomic import atomic_file
 from .errors import S2MError
@@ -47,13 +49,9 @@ FORMAT_NAME = "s2m-bundle"
 FORMAT_VERSION = 1
 MANIFEST_KEY = "__manifest__"
 NETWORKS = ("model_prior", "model", "model_trans")
-CONDITION_COMPONENTS = (  # REFERENCE §1 fixed order, with each component's feature count
-    ("lpressure_toes", 8), ("lpressure_heel", 8), ("limu", 6), ("lothers", 3),
-    ("rpressure_toes", 8), ("rpressure_heel", 8), ("rimu", 6), ("rothers", 3),
-)
-CROSS_HEADS = 8  # the cross-attention always has one head per insole component
+CROSS_HEADS = len(CONDITION_COMPONENTS)  # the cross-attention has one head per insole component
 NORMALIZER_FIELDS = {
-    "poses_mean": 66, "poses_std": 66, "insoles_mean": 50, "insoles_std": 50,
+    "poses_mean": 66, "poses_std": 66, "insoles_mean": FEATURES, "insoles_std": FEATURES,
     "distances_mean": 21, "distances_std": 21,
 }
 REQUIRED_CONFIG = (
@@ -121,9 +119,9 @@ def check_config(config: Dict[str, Any], where: str) -> None:
         if k in CONFIG_LIMITS and config[k] > CONFIG_LIMITS[k]:
             raise S2MError(f"{where}: config {k} = {config[k]}, more than any real model "
                            f"(at most {CONFIG_LIMITS[k]} accepted)")
-    if (config["input_dim"], config["output_dim"]) != (50, 66):
+    if (config["input_dim"], config["output_dim"]) != (FEATURES, 66):
         got = f"{config['input_dim']}/{config['output_dim']}"
-        raise S2MError(f"{where}: input_dim/output_dim are {got}, 50/66 expected")
+        raise S2MError(f"{where}: input_dim/output_dim are {got}, {FEATURES}/66 expected")
     d, heads, W = config["hidden_dim"], config["transformer_n_heads"], config["input_T"]
     if d % heads or d % CROSS_HEADS:
         raise S2MError(f"{where}: hidden_dim {d} must divide by transformer_n_heads {heads} and by {CROSS_HEADS}")
@@ -183,7 +181,8 @@ def expected_shapes(config: Dict[str, Any]) -> Dict[str, Dict[str, Shape]]:
     prior.update(_linear("out_proj_body", d, 39))
 
     cond: Dict[str, Shape] = {"temporal_pe.positional_encoding": (W, d)}
-    for name, n_in in CONDITION_COMPONENTS:
+    for name, part in CONDITION_COMPONENTS:
+        n_in = part.stop - part.start
         p = f"condition_emb_{name}"
         cond.update({**_linear(f"{p}.0", n_in, d), **_linear(f"{p}.2", d, d), **_linear(f"{p}.4", d, d)})
     for l in range(L):

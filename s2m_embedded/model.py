@@ -23,6 +23,8 @@ from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
+from firmware_bridge.features import CONDITION_COMPONENTS, IMU_FEATURES
+
 from . import blas, bundle
 from .allocator import keep_freed_memory
 from .crew import Crew, Rendezvous
@@ -41,10 +43,6 @@ from .normalizer import Normalizer
 from .workers import Arena, WorkerProcesses
 
 F32 = np.float32
-# Slices of the 50 insole features feeding the 8 conditioning MLPs, in the network's order (§1).
-CONDITION_SLICES = (slice(8, 16), slice(0, 8), slice(16, 22), slice(22, 25),
-                    slice(33, 41), slice(25, 33), slice(41, 47), slice(47, 50))
-IMU_FEATURES = np.r_[16:22, 41:47]  # both IMUs: the displacement predictor's input
 POSE_PARTS = ((0, 12, "left_leg"), (12, 24, "right_leg"), (24, 63, "body"))
 # Windows per core in one call shared with worker processes: three give each process's matrix
 # products 900 rows at the authors' size and a sequence a third fewer calls (60 s offline at 50
@@ -236,7 +234,7 @@ def _prepare_prior(p: Dict[str, np.ndarray], cond: Dict[str, np.ndarray], cfg: D
 def _prepare_cond(p: Dict[str, np.ndarray], cfg: Dict[str, Any]) -> Dict[str, Any]:
     d = cfg["hidden_dim"]
     mlps = []
-    for (name, _), sl in zip(bundle.CONDITION_COMPONENTS, CONDITION_SLICES):
+    for name, sl in CONDITION_COMPONENTS:
         mlps.append((sl, [_lin(p, f"condition_emb_{name}.{i}") for i in (0, 2, 4)]))
     kv = []
     for l in range(cfg["num_layers"]):

@@ -18,7 +18,7 @@ is killed leaves `*.partial` files, never a truncated `OUT`.
 - `.bvh`: `bvh.write_bvh` on the UnderPressure skeleton or `--skeleton`, feet on the floor.
 
 Pose flags (`flags`, also the ring records' flags): bit 0 an insole frame was interpolated across
-lost samples, bit 1 an insole was silent and its last features were held (session_file.GapFiller),
+lost samples, bit 1 an insole was silent and its last features were held (firmware_bridge.frames),
 bit 2 the first pose after `s2m run` changed the number of sampler steps (a seam).
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ from typing import Any, Dict, List, Optional, Sequence, TextIO, Union
 
 import numpy as np
 
-from .atomic import atomic_file
+from .atomic import PARTIAL_SUFFIX, atomic_file
 from .bvh import write_bvh
 from .errors import S2MError
 from .sequence import Motion
@@ -39,12 +39,9 @@ from .skeleton import JOINT_NAMES, Skeleton
 
 F32 = np.float32
 KINDS = ("bvh", "npz", "jsonl")
-PARTIAL_SUFFIX = ".partial"
 JSON_DECIMALS = 6  # 1 µm: below float32's resolution at a few metres
 
-FLAG_INPUT_FILLED = 1
-FLAG_INPUT_HELD = 2
-FLAG_STEPS_CHANGED = 4
+FLAG_STEPS_CHANGED = 4  # bits 0 and 1 are the input's (firmware_bridge.resample)
 
 SkeletonArg = Union[Skeleton, str, "os.PathLike[str]", None]
 

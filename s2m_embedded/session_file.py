@@ -1,4 +1,4 @@
-"""The raw input of a live session (`s2m run --record FILE`), and how raw samples become model frames.
+"""The raw input of a live session (`s2m run --record FILE`): writing it and reading it back.
 
 Format. A session recording is a Moticon OpenGo-style text export, so every tool that reads those
 reads it: `s2m replay FILE`, `s2m simulate FILE` (replays it as a device), `read_opengo`, a
@@ -25,13 +25,9 @@ Complete or partial. While recording, the file is `FILE.partial`; `close()` writ
 line and renames it to FILE. A session that was killed leaves `FILE.partial` without the end
 line: `read_session` reads it (dropping a cut last line) and says it is partial.
 
-Frames. `FramePipeline` turns samples into the model's 30 Hz frames: IMU frame -> world frame
-(firmware_bridge.imu_frame) -> resampling (firmware_bridge.resample) -> `GapFiller`. Live, it runs
-on the samples as they arrive; `session_frames` runs the same streaming pipeline on a recording's
-samples in their recorded arrival order. That matters: when the two insoles' samples arrive
-skewed (two ports), the streaming orientation calibration and the resampler's decisions after a
-long silence depend on the arrival order, so only the arrival order reproduces the live frames
-exactly. `fill_gaps` is the batch form for exports without arrival order (OpenGo files).
+Frames. `firmware_bridge.frames.stream_frames` runs a recording's samples (`read_session`, in
+their recorded arrival order) through the same streaming pipeline as the live session, so a
+replay sees the live frames.
 """
 from __future__ import annotations
 
@@ -40,23 +36,21 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Iterable, List, NamedTuple, Optional, Sequence, TextIO, Tuple, Union
+from typing import Dict, List, Optional, TextIO, Tuple, Union
 
 import numpy as np
 
-from firmware_bridge.imu_frame import DEFAULT_GAIN, WorldFrameStream
+from firmware_bridge.features import FEATURES_PER_SIDE, SIDES, side_offset
+from firmware_bridge.imu_frame import DEFAULT_GAIN
 from firmware_bridge.opengo import Recording, read_opengo
-from firmware_bridge.resample import Flag, FrameAssembler, Resampled
-from firmware_bridge.samples import FEATURES, FEATURES_PER_SIDE, SIDES, Sample, side_offset
+from firmware_bridge.samples import Sample
 
+from .atomic import PARTIAL_SUFFIX
 from .errors import S2MError
-from .outputs import FLAG_INPUT_FILLED, FLAG_INPUT_HELD, PARTIAL_SUFFIX
 
 FORMAT_KEY = "s2m session"
 FORMAT_VERSION = 1
 END_PREFIX = "# End:"
-FRAME_RATE = 30.0
-MAX_GAP_S = 0.2  # resampling: a side silent for longer is MISSING (see firmware_bridge.resample)
 REORDER_S = 1.0
 
 _SIDE_WORD = {"L": "left", "R": "right"}
@@ -266,143 +260,3 @@ def read_session(path: Union[str, Path]) -> SessionRecording:
     """Read a session recording (complete, or the `.partial` of a session that was killed)."""
     recording, complete = read_session_table(path)
     return SessionRecording(Path(path), recording.meta, recording_samples(recording), complete=complete)
-
-
-# ---- samples -> model frames -------------------------------------------------------------------
-
-class ModelFrame(NamedTuple):
-    """One frame for the model: time (source clock, s), 50 features (world frame), pose flags."""
-
-    t_s: float
-    features: np.ndarray  # [50] float32
-    flags: int  # FLAG_INPUT_FILLED | FLAG_INPUT_HELD
-
-
-class GapFiller:
-    """Resampled frames -> frames the model accepts (it refuses NaN).
-
-    A side that is MISSING (silent for longer than max_gap_s) gets its last real features held,
-    and the pose is flagged FLAG_INPUT_HELD; frames before both sides have had a real frame are
-    dropped (there is nothing to hold yet). A FILLED side (interpolated across lost samples) only
-    sets FLAG_INPUT_FILLED.
-    """
-
-    def __init__(self) -> None:
-        self._last: List[Optional[np.ndarray]] = [None, None]
-        self.dropped = 0  # leading frames without both sides
-        self.held = 0  # frames with a side held
-
-    def push(self, t_s: float, features: np.ndarray, flags: Sequence[int]) -> Optional[ModelFrame]:
-        out = np.array(features, np.float32)  # [50]
-        pose_flags = 0
-        for column, side in enumerate(SIDES):
-            block = slice(side_offset(side), side_offset(side) + FEATURES_PER_SIDE)
-            if int(flags[column]) == Flag.MISSING or not np.isfinite(out[block]).all():
-                if self._last[column] is None:
-                    pose_flags = -1
-                    continue
-                out[block] = self._last[column]
-                pose_flags |= FLAG_INPUT_HELD
-            else:
-                self._last[column] = out[block].copy()
-                if int(flags[column]) == Flag.FILLED:
-                    pose_flags |= FLAG_INPUT_FILLED
-        if pose_flags < 0 or any(last is None for last in self._last):
-            self.dropped += 1
-            return None
-        self.held += bool(pose_flags & FLAG_INPUT_HELD)
-        return ModelFrame(float(t_s), out, pose_flags)
-
-
-@dataclass
-class FrameTable:
-    """A whole sequence of model frames (the batch form of a list of ModelFrame)."""
-
-    t_s: np.ndarray  # [F] float64
-    features: np.ndarray  # [F, 50] float32
-    flags: np.ndarray  # [F] uint32
-    dropped: int = 0
-    held: int = 0
-
-    def __len__(self) -> int:
-        return len(self.t_s)
-
-
-def fill_gaps(resampled: Resampled) -> FrameTable:
-    """GapFiller over a whole resampled sequence (batch-resampled exports)."""
-    filler = GapFiller()
-    frames = [f for f in (filler.push(t, x, fl) for t, x, fl in
-                          zip(resampled.t_s, resampled.features, resampled.flags)) if f is not None]
-    return frame_table(frames, filler)
-
-
-def session_frames(samples: Iterable[Sample], gain: float = DEFAULT_GAIN) -> FrameTable:
-    """Model frames of recorded samples in arrival order: what FramePipeline gave live.
-
-    The samples are consumed as they come (an iterator streams a file through), and the frames
-    are kept as arrays only, about 210 bytes per 30 Hz frame."""
-    pipeline = FramePipeline(gain)
-    table = _TableBuilder()
-    for s in samples:
-        table.extend(pipeline.push(s))
-    table.extend(pipeline.flush())
-    return table.done(pipeline.filler)
-
-
-class _TableBuilder:
-    """Frames appended into growing arrays (no per-frame Python objects kept)."""
-
-    def __init__(self) -> None:
-        self.n = 0
-        self.t = np.zeros(1024)
-        self.features = np.zeros((1024, FEATURES), np.float32)
-        self.flags = np.zeros(1024, np.uint32)
-
-    def extend(self, frames: Sequence[ModelFrame]) -> None:
-        for f in frames:
-            if self.n == len(self.t):
-                grow = len(self.t)
-                self.t = np.concatenate([self.t, np.zeros(grow)])
-                self.features = np.concatenate([self.features, np.zeros((grow, FEATURES), np.float32)])
-                self.flags = np.concatenate([self.flags, np.zeros(grow, np.uint32)])
-            self.t[self.n], self.features[self.n], self.flags[self.n] = f.t_s, f.features, f.flags
-            self.n += 1
-
-    def done(self, filler: GapFiller) -> FrameTable:
-        n = self.n
-        return FrameTable(self.t[:n].copy(), self.features[:n].copy(), self.flags[:n].copy(), filler.dropped,
-                          filler.held)
-
-
-def frame_table(frames: Sequence[ModelFrame], filler: GapFiller) -> FrameTable:
-    if not frames:
-        return FrameTable(np.zeros(0), np.zeros((0, FEATURES), np.float32), np.zeros(0, np.uint32),
-                          filler.dropped, filler.held)
-    return FrameTable(np.array([f.t_s for f in frames]), np.stack([f.features for f in frames]),
-                      np.array([f.flags for f in frames], np.uint32), filler.dropped, filler.held)
-
-
-class FramePipeline:
-    """Live samples (IMU frame) -> model frames: world frame, 30 Hz resampling, gap filling."""
-
-    def __init__(self, gain: float = DEFAULT_GAIN) -> None:
-        self.world = WorldFrameStream(gain=gain)
-        self.assembler = FrameAssembler(rate=FRAME_RATE, max_gap_s=MAX_GAP_S)
-        self.filler = GapFiller()
-
-    def push(self, sample: Sample) -> List[ModelFrame]:
-        out: List[ModelFrame] = []
-        for converted in self.world.push(sample):
-            out += self._frames(self.assembler.push(converted))
-        return out
-
-    def flush(self) -> List[ModelFrame]:
-        """End of the stream: the samples still held for calibration, then the last frames."""
-        out: List[ModelFrame] = []
-        for converted in self.world.flush():
-            out += self._frames(self.assembler.push(converted))
-        return out + self._frames(self.assembler.flush())
-
-    def _frames(self, frames: list) -> List[ModelFrame]:
-        made = (self.filler.push(f.t_s, f.features, f.flags) for f in frames)
-        return [m for m in made if m is not None]

@@ -12,13 +12,13 @@ import pytest
 from conftest import REPO, shared_path
 
 from firmware_bridge.errors import BridgeError
+from firmware_bridge.features import SIDES
 from firmware_bridge.foot_ins import foot_ins, prefix_product, qexp, qmul
 from firmware_bridge.gait_events import detect_events, detect_foot, gait_timing, standing_load
 from firmware_bridge.gait_report import InsoleSeries, analyse, series_from_recording
 from firmware_bridge.gait_truth import compare
 from firmware_bridge.imu_frame import quat_from_rotation_vector, quat_mul
 from firmware_bridge.opengo import read_opengo
-from firmware_bridge.samples import SIDES
 from firmware_bridge.synthetic import make_clip
 from s2m_embedded.cli import main
 from s2m_embedded.session_file import SessionRecorder

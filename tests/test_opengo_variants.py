@@ -17,8 +17,8 @@ from conftest import REPO
 from opengo_files import split_export, tile_export, write_export
 
 from firmware_bridge import BridgeError, read_opengo
+from firmware_bridge.frames import stream_frames
 from firmware_bridge.opengo import BLOCK_BYTES
-from s2m_embedded.session_file import session_frames
 
 FAST = "opengo_walk_fast.txt"
 NORMAL = "opengo_walk_normal.txt"
@@ -28,7 +28,7 @@ VELOCITY_NAMES = ["left COP velocity[1]", "right COP velocity[1]"]
 
 def pipeline_frames(rec) -> int:
     """Frames `s2m replay` gives the model for a recording (world frame, 30 Hz, gaps held)."""
-    return len(session_frames(rec.samples()))
+    return len(stream_frames(rec.samples()))
 
 
 def expected_frames(rec) -> int:
@@ -124,7 +124,7 @@ def test_any_export_rate(recordings_dir: Path, tmp_path: Path, rate: int) -> Non
     assert rec.rate_hz == rate
     assert np.all(np.diff(rec.sequence) >= 1)
     assert pipeline_frames(rec) == expected_frames(rec)
-    frames = session_frames(rec.samples())
+    frames = stream_frames(rec.samples())
     assert np.isfinite(frames.features).all() and frames.t_s[0] == pytest.approx(rec.t_s[0])
 
 
@@ -143,7 +143,7 @@ def test_an_insole_absent_for_seconds(recordings_dir: Path, tmp_path: Path) -> N
     rec = read_opengo(path)
     assert rec.t_s[0] == pytest.approx(3.0) and rec.t_s[-1] == pytest.approx(15.0)
     assert not rec.valid[(rec.t_s >= 7.0) & (rec.t_s < 9.0), 1].any()
-    frames = session_frames(rec.samples())
+    frames = stream_frames(rec.samples())
     assert len(frames) == expected_frames(rec) == 361
     held = (frames.flags & 2) != 0  # FLAG_INPUT_HELD: the silent right insole's last features held
     assert held[(frames.t_s > 7.3) & (frames.t_s < 8.9)].all() and not held[frames.t_s < 6.9].any()

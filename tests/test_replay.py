@@ -13,23 +13,18 @@ import numpy as np
 import pytest
 from conftest import require_torch, shared_path
 
+from firmware_bridge.frames import FramePipeline, fill_gaps, frame_table, stream_frames
 from firmware_bridge.imu_frame import samples_to_world
 from firmware_bridge.opengo import read_opengo
-from firmware_bridge.resample import resample_samples
+from firmware_bridge.resample import FLAG_INPUT_HELD, resample_samples
 from firmware_bridge.samples import Sample
 from s2m_embedded import S2MError, load_model
 from s2m_embedded.bvh import read_bvh
-from s2m_embedded.cmd_replay import load_input, reconstruct_windows
-from s2m_embedded.outputs import FLAG_INPUT_HELD, StreamingOutputs, read_spool
+from s2m_embedded.inputs import load_input
+from s2m_embedded.outputs import StreamingOutputs, read_spool
+from s2m_embedded.replay import reconstruct_windows
 from s2m_embedded.sequence import Motion, reconstruct
-from s2m_embedded.session_file import (
-    FramePipeline,
-    SessionRecorder,
-    fill_gaps,
-    frame_table,
-    read_session,
-    session_frames,
-)
+from s2m_embedded.session_file import SessionRecorder, read_session
 
 FAST = "opengo_walk_fast.txt"  # 10 s, the left insole starts late
 NORMAL = "opengo_walk_normal.txt"  # 17.5 s
@@ -240,7 +235,7 @@ def test_a_recording_replays_the_live_frames_even_with_skewed_arrival(recordings
     live += pipeline.flush()
     recorder.close()
     session = read_session(tmp_path / "s.txt")
-    replayed = session_frames(session.samples, session.gain)
+    replayed = stream_frames(session.samples, session.gain)
     assert np.array_equal(np.stack([f.features for f in live]), replayed.features)
     assert np.array_equal([f.flags for f in live], replayed.flags)
     # (in time order instead, the right insole's first frames after its silence would differ)

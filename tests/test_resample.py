@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from firmware_bridge import BridgeError
+from firmware_bridge.features import FEATURES_PER_SIDE
 from firmware_bridge.opengo import read_opengo
 from firmware_bridge.resample import (
     Flag,
@@ -16,7 +17,7 @@ from firmware_bridge.resample import (
     Resampled,
     resample_samples,
 )
-from firmware_bridge.samples import FEATURES_PER_SIDE, Sample
+from firmware_bridge.samples import Sample
 
 SLOPES = np.linspace(-3.0, 5.0, FEATURES_PER_SIDE)  # per feature, units per second
 OFFSETS = np.linspace(10.0, 20.0, FEATURES_PER_SIDE)

@@ -18,8 +18,8 @@ from conftest import require_torch, shared_path
 
 from s2m_embedded import load_model
 from s2m_embedded.bvh import read_bvh
-from s2m_embedded.cmd_replay import load_input
-from s2m_embedded.cmd_run import AdaptiveReconstructor, StepGovernor
+from s2m_embedded.inputs import load_input
+from s2m_embedded.live import AdaptiveReconstructor, StepGovernor
 from s2m_embedded.outputs import FLAG_STEPS_CHANGED
 from s2m_embedded.sequence import Motion, Reconstructor
 

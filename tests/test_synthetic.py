@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from firmware_bridge.errors import BridgeError
-from firmware_bridge.samples import FEATURES_PER_SIDE, Sample
+from firmware_bridge.features import FEATURES_PER_SIDE
+from firmware_bridge.samples import Sample
 from firmware_bridge.synthetic import CELL_AREA, dataset_seed, gait, make_clip, make_dataset
 
 G = 9.81

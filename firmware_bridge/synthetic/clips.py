@@ -26,7 +26,8 @@ from typing import Iterator, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from ..errors import BridgeError
-from ..samples import ACC, COP, FEATURES, FEATURES_PER_SIDE, FORCE, GYRO, PRESSURE, SIDES, Sample
+from ..features import ACC, COP, FEATURES, FEATURES_PER_SIDE, FORCE, GYRO, PRESSURE, SIDES
+from ..samples import Sample
 from . import gait
 
 DEVICE_HZ = 100

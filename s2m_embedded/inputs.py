@@ -1,0 +1,93 @@
+"""Recordings -> model frames: what `s2m replay` reads.
+
+A recording is one of
+- a Moticon OpenGo text export: IMU-frame acceleration, turned into the world frame by the
+  in-the-wild orientation filter (firmware_bridge.imu_frame, `gain`), resampled to 30 Hz, with
+  the export's marked events;
+- a session recorded by `s2m run --record` (session_file.py; its `.partial` too): the same steps
+  with the same settings, so the model sees exactly the frames the live session saw;
+- an `.npz` with `insole` [F, 50] (model-ready: dataset units, world-frame acceleration) and
+  optionally `joints` [F, 22, 3] ground truth (metres). Our own output `.npz` files qualify
+  (their `insole` is the model input).
+
+Frames where an insole was silent are filled as `s2m run` does (firmware_bridge.frames.GapFiller).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from firmware_bridge.features import FEATURES
+from firmware_bridge.frames import FrameTable, stream_frames
+from firmware_bridge.imu_frame import DEFAULT_GAIN
+from firmware_bridge.opengo import Event, read_opengo
+
+from .errors import S2MError
+from .sequence import FPS
+from .session_file import FORMAT_KEY, read_session
+
+
+@dataclass
+class ReplayInput:
+    """What a recording gives the model: frames, and ground truth when the file has it."""
+
+    frames: FrameTable
+    kind: str  # "opengo", "session" or "npz"
+    truth: Optional[np.ndarray] = None  # [F, 22, 3]
+    gain: Optional[float] = None
+    notes: List[str] = field(default_factory=list)
+    header: Dict[str, str] = field(default_factory=dict)  # a session recording's header lines
+    events: List[Event] = field(default_factory=list)  # an OpenGo export's marked events
+
+
+def _is_session_file(path: Path) -> bool:
+    with open(path, "rb") as f:
+        head = f.read(4096).decode("utf-8", "replace")
+    return any(line.startswith(f"# {FORMAT_KEY}:") for line in head.splitlines())
+
+
+def _load_npz(path: Path) -> ReplayInput:
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            data = {k: npz[k] for k in npz.files}
+    except (OSError, ValueError) as e:
+        raise S2MError(f"{path}: not a readable .npz ({type(e).__name__}: {e})") from None
+    if "insole" not in data:
+        raise S2MError(f"{path}: no 'insole' array; an .npz input needs insole [F, 50] "
+                       f"(has: {', '.join(sorted(data)) or 'nothing'})")
+    insole = np.asarray(data["insole"], np.float32)
+    if insole.ndim != 2 or insole.shape[1] != FEATURES:
+        raise S2MError(f"{path}: 'insole' has shape {list(insole.shape)}, [frames, 50] expected")
+    F = len(insole)
+    truth = None
+    if "joints" in data:
+        truth = np.asarray(data["joints"], np.float32)
+        if truth.shape != (F, 22, 3):
+            raise S2MError(f"{path}: 'joints' has shape {list(truth.shape)}, [{F}, 22, 3] expected "
+                           "(one pose per insole frame)")
+    t = np.asarray(data["t"], np.float64) if "t" in data and data["t"].shape == (F,) else np.arange(F) / FPS
+    flags = np.asarray(data["flags"], np.uint32) if "flags" in data and data["flags"].shape == (F,) \
+        else np.zeros(F, np.uint32)
+    return ReplayInput(FrameTable(t, insole, flags), "npz", truth)
+
+
+def load_input(path: Path, gain: Optional[float] = None) -> ReplayInput:
+    """Read RECORDING (module docstring) into model frames."""
+    if not path.is_file():
+        raise S2MError(f"{path}: no such recording")
+    if path.suffix.lower() == ".npz":
+        return _load_npz(path)
+    if _is_session_file(path):
+        session = read_session(path)
+        g = session.gain if gain is None else gain
+        result = ReplayInput(stream_frames(session.samples, g), "session", gain=g, header=session.meta)
+        if not session.complete:
+            result.notes.append("partial recording: the session did not end cleanly; replaying what was saved")
+        return result
+    g = DEFAULT_GAIN if gain is None else gain
+    recording = read_opengo(path)
+    # streamed: the file's rows pass through once, only the 30 Hz frames are kept
+    return ReplayInput(stream_frames(recording.samples(), g), "opengo", gain=g, events=recording.events)

@@ -1,0 +1,213 @@
+"""The threads of a live session, between a sample source and the pose outputs.
+
+    source reader thread(s)  (e.g. SerialSource: read, decode, sequence/clock checks; never wait for us)
+        -> InputThread       (record raw sample -> IMU to world frame -> 30 Hz frames -> gap filling)
+        -> frame queue
+        -> run_session       (main thread: one window per push -> Publisher -> ring + streaming files)
+    StatusThread             (status.py: one status line on stderr every second)
+
+Reading the input never waits for the network: the reader threads buffer samples while the main
+thread denoises a window, and the input thread keeps the recording and the frame clock current.
+"""
+from __future__ import annotations
+
+import collections
+import queue
+import threading
+import time
+from typing import Any, Deque, Dict, List, Optional, Tuple
+
+import numpy as np
+
+from firmware_bridge.frames import FramePipeline, ModelFrame
+from firmware_bridge.samples import Sample
+
+from .errors import S2MError
+from .live import AdaptiveReconstructor, StepGovernor
+from .outputs import FLAG_STEPS_CHANGED, StreamingOutputs
+from .ring import PoseWriter
+from .sequence import FPS, Motion
+from .session_file import SessionRecorder
+from .status import Counters, Printer
+
+FLUSH_PERIOD_S = 1.0  # recording and output files are handed to the OS this often
+END = object()  # end of the frame stream
+
+
+class InputThread(threading.Thread):
+    """Sample source -> (recording) -> FramePipeline -> frame queue, until `stop` is set."""
+
+    def __init__(self, source: Any, pipeline: FramePipeline, recorder: Optional[SessionRecorder],
+                 frames: queue.Queue[Any], stop: threading.Event, counters: Counters,
+                 idle_exit_s: Optional[float]) -> None:
+        super().__init__(name="s2m-input", daemon=True)
+        self.source, self.pipeline, self.recorder = source, pipeline, recorder
+        self.frames, self.stop, self.counters = frames, stop, counters
+        self.idle_exit_s = idle_exit_s
+        self.error: Optional[BaseException] = None
+        self.ended_idle = False
+        self._last_t: Dict[str, int] = {}
+
+    def run(self) -> None:
+        try:
+            self._loop()
+            self.source.close()
+            while True:  # what the serial threads had already received
+                sample = self.source.get(timeout=0)
+                if sample is None:
+                    break
+                self._take(sample)
+            self._emit(self.pipeline.flush(), time.monotonic())
+        except BaseException as e:  # noqa: BLE001 - handed to the main thread, which reports it
+            self.error = e
+            self.source.close()
+        finally:
+            try:
+                if self.recorder is not None:
+                    if self.error is None:
+                        self.recorder.close()
+                    else:
+                        self.recorder.abort()
+            except OSError as e:
+                self.error = self.error or e
+            self.frames.put(END)
+
+    def _loop(self) -> None:
+        last_sample = last_flush = time.monotonic()
+        got_any = False
+        while not self.stop.is_set():
+            sample = self.source.get(timeout=0.05)
+            now = time.monotonic()
+            if sample is not None:
+                self._take(sample)
+                last_sample, got_any = now, True
+            elif self.idle_exit_s is not None and got_any and now - last_sample > self.idle_exit_s:
+                self.ended_idle = True
+                self.stop.set()
+            if self.recorder is not None and now - last_flush > FLUSH_PERIOD_S:
+                self.recorder.flush()
+                last_flush = now
+
+    def _take(self, sample: Sample) -> None:
+        c = self.counters
+        t = int(sample.t_us)
+        last = self._last_t.get(sample.side)
+        if (last is not None and t <= last) or (self.recorder is not None and not self.recorder.add(sample)):
+            with c.lock:
+                c.refused += 1
+            return
+        self._last_t[sample.side] = t
+        c.mark_clock(time.monotonic(), t)
+        with c.lock:
+            c.samples += 1
+            c.samples_by_side[sample.side] = c.samples_by_side.get(sample.side, 0) + 1
+        self._emit(self.pipeline.push(sample), time.monotonic())
+
+    def _emit(self, made: List[ModelFrame], now: float) -> None:
+        if not made:
+            return
+        with self.counters.lock:
+            self.counters.frames += len(made)
+        for frame in made:
+            self.frames.put((frame, now))
+
+
+class Publisher:
+    """Poses -> ring and files, with the frames' times, flags and insole features."""
+
+    def __init__(self, ring: Optional[PoseWriter], outputs: Optional[StreamingOutputs], counters: Counters) -> None:
+        self.ring, self.outputs, self.counters = ring, outputs, counters
+        self.pending: Deque[Tuple[ModelFrame, float]] = collections.deque()  # pushed, not yet published
+        self.published = 0
+        self.seams: set = set()
+        self._last_flush = time.monotonic()
+
+    def publish(self, motion: Motion) -> None:
+        n = len(motion)
+        if n == 0:
+            return
+        if motion.start != self.published:
+            raise S2MError(f"internal: poses start at frame {motion.start}, expected {self.published}")
+        taken = [self.pending.popleft() for _ in range(n)]
+        flags = np.array([f.flags for f, _ in taken], np.uint32)
+        for k in range(n):
+            if motion.start + k in self.seams:
+                flags[k] |= FLAG_STEPS_CHANGED
+        t = np.array([f.t_s for f, _ in taken], np.float64)
+        if self.ring is not None:
+            self.ring.write_many(motion.global_joints, motion.root, t, flags)
+        if self.outputs is not None:
+            self.outputs.append(motion, flags=flags, t=t, insole=np.stack([f.features for f, _ in taken]))
+        now = time.monotonic()
+        with self.counters.lock:
+            self.counters.latencies.extend(now - ready for _, ready in taken)
+            self.counters.poses += n
+        self.published += n
+        if self.outputs is not None and now - self._last_flush > FLUSH_PERIOD_S:
+            self.outputs.flush()
+            self._last_flush = now
+
+
+def run_session(recon: AdaptiveReconstructor, governor: StepGovernor, frames: queue.Queue[Any],
+                publisher: Publisher, counters: Counters, printer: Printer, stop: threading.Event,
+                duration: Optional[float], t_start: float) -> None:
+    """The main loop: frames in, one window per push, poses out, until the input thread ends."""
+    backlog: Deque[Tuple[ModelFrame, float]] = collections.deque()
+    hop = recon.window // 2
+    last_floor_note = 0.0
+    stop_limit: Optional[int] = None  # once stopping: frames past this one are not reconstructed
+    while True:
+        if duration is not None and time.monotonic() - t_start >= duration:
+            stop.set()
+        try:
+            item = frames.get(timeout=0.1)
+        except queue.Empty:
+            continue
+        ended = False
+        while True:
+            if item is END:
+                ended = True
+            else:
+                backlog.append(item)
+            try:
+                item = frames.get_nowait()
+            except queue.Empty:
+                break
+        if stop.is_set():
+            # Bounded shutdown: at most one more regular window, then the clip-end one.
+            if stop_limit is None:
+                stop_limit = recon.emitted + recon.window
+            while backlog and recon.received + len(backlog) > stop_limit:
+                backlog.pop()
+                counters.unreconstructed += 1
+        while backlog:
+            n = min(len(backlog), recon.frames_needed())
+            chunk = [backlog.popleft() for _ in range(n)]
+            publisher.pending.extend(chunk)
+            t0 = time.monotonic()
+            motion = recon.push(np.stack([f.features for f, _ in chunk]))
+            window_s = time.monotonic() - t0
+            publisher.publish(motion)
+            if not len(motion):
+                continue
+            budget = hop / (FPS * counters.speed())
+            with counters.lock:
+                counters.windows += 1
+                counters.window_s.append(window_s)
+                counters.budget_s = budget
+            waiting = len(backlog) + frames.qsize()
+            new_steps = governor.observe(window_s, budget, waiting, hop)
+            if new_steps is not None:
+                old = recon.steps
+                printer(f"BEHIND: windows take {governor.mean_s:.3f} s of a {budget:.3f} s budget, {waiting} "
+                        f"frames waiting; lowering steps {old} -> {new_steps} from frame {recon.emitted}")
+                publisher.seams.add(recon.emitted)
+                publisher.publish(recon.set_steps(new_steps))
+                with counters.lock:
+                    counters.steps = recon.steps
+            elif governor.at_floor and time.monotonic() - last_floor_note > 5.0:
+                last_floor_note = time.monotonic()
+                printer(f"BEHIND at the minimum of {governor.min_steps} steps: latency grows "
+                        f"({waiting} frames waiting); use a smaller model or a faster board")
+        if ended:
+            return

@@ -1,0 +1,111 @@
+"""A live session's shared counters and its status line on stderr (one a second).
+
+Status line fields: input sample rate (both insoles, and per side), frames per second, samples
+lost (sequence gaps, plus consumer overflows), windows per second, latency from a frame's last
+sample to its pose (mean and max over the last second), real-time margin (1 - window time /
+budget), current steps, poses published.
+"""
+from __future__ import annotations
+
+import collections
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Deque, Dict, List, TextIO, Tuple
+
+import numpy as np
+
+from firmware_bridge.features import SIDES
+
+STATUS_PERIOD_S = 1.0
+CLOCK_SPAN_S = 3.0  # the input's pace (source seconds per wall second) is measured over this
+
+
+@dataclass
+class Counters:
+    """Counts shared by the threads (under `lock`); the status thread prints their changes."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    samples: int = 0
+    samples_by_side: Dict[str, int] = field(default_factory=lambda: {s: 0 for s in SIDES})
+    frames: int = 0
+    refused: int = 0  # samples out of time order (per side, or too late for the recording)
+    windows: int = 0
+    poses: int = 0
+    window_s: List[float] = field(default_factory=list)  # since the last status line
+    budget_s: float = float("nan")
+    latencies: List[float] = field(default_factory=list)  # since the last status line
+    clock_marks: Deque[Tuple[float, int]] = field(default_factory=collections.deque)  # (wall s, sample µs)
+    steps: int = 0
+    unreconstructed: int = 0  # frames received after a stop beyond the last window (in --record only)
+
+    def mark_clock(self, wall_s: float, t_us: int) -> None:
+        """Note the source clock against the wall clock (at most every 50 ms, the last CLOCK_SPAN_S)."""
+        with self.lock:
+            marks = self.clock_marks
+            if marks and wall_s - marks[-1][0] < 0.05:
+                return
+            marks.append((wall_s, t_us))
+            while len(marks) > 2 and wall_s - marks[0][0] > CLOCK_SPAN_S:
+                marks.popleft()
+
+    def speed(self) -> float:
+        """Source seconds per wall second (1 live; more for an accelerated simulation)."""
+        with self.lock:
+            marks = list(self.clock_marks)
+        if len(marks) < 2 or marks[-1][0] - marks[0][0] < 0.25:
+            return 1.0
+        (w0, t0), (w1, t1) = marks[0], marks[-1]
+        return max(1e-3, (t1 - t0) / 1e6 / (w1 - w0))
+
+
+class Printer:
+    """Lines on stderr from several threads, never interleaved."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self.stream = stream
+        self.lock = threading.Lock()
+
+    def __call__(self, text: str) -> None:
+        with self.lock:
+            self.stream.write(f"s2m run: {text}\n")
+            self.stream.flush()
+
+
+class StatusThread(threading.Thread):
+    def __init__(self, counters: Counters, source: Any, printer: Printer, done: threading.Event) -> None:
+        super().__init__(name="s2m-status", daemon=True)
+        self.counters, self.source, self.printer, self.done = counters, source, printer, done
+        self.margin = float("nan")
+
+    def run(self) -> None:
+        c = self.counters
+        last_t = time.monotonic()
+        with c.lock:
+            last = (c.samples, dict(c.samples_by_side), c.frames, c.windows)
+        while not self.done.wait(STATUS_PERIOD_S):
+            now = time.monotonic()
+            dt = max(1e-6, now - last_t)
+            with c.lock:
+                current = (c.samples, dict(c.samples_by_side), c.frames, c.windows)
+                window_s, c.window_s = c.window_s, []
+                latencies, c.latencies = c.latencies, []
+                budget, steps, poses = c.budget_s, c.steps, c.poses
+            self.printer(self.line(current, last, dt, window_s, latencies, budget, steps, poses))
+            last, last_t = current, now
+
+    def line(self, current: tuple, last: tuple, dt: float, window_s: List[float], latencies: List[float],
+             budget: float, steps: int, poses: int) -> str:
+        samples, by_side, frames, windows = current
+        rate = (samples - last[0]) / dt
+        sides = " / ".join(f"{s} {(by_side[s] - last[1][s]) / dt:.0f}" for s in SIDES)
+        stats = self.source.stats()
+        if window_s and math.isfinite(budget) and budget > 0:
+            self.margin = 1.0 - float(np.mean(window_s)) / budget
+        margin = f"{100 * self.margin:+.0f}%" if math.isfinite(self.margin) else "n/a"
+        latency = (f"{np.mean(latencies):.2f} s (max {max(latencies):.2f})" if latencies else "n/a")
+        stalled = " · NO INPUT" if samples == last[0] else ""
+        return (f"in {rate:.0f} Hz ({sides}) · {(frames - last[2]) / dt:.1f} frames/s · "
+                f"drops {stats.drops + stats.overflows} total · {(windows - last[3]) / dt:.1f} windows/s · "
+                f"latency {latency} · margin {margin} · steps {steps} · poses {poses}{stalled}")
