@@ -45,9 +45,10 @@ from typing import Deque, Dict, Iterator, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from .errors import BridgeError
+from .features import FEATURES_PER_SIDE, SIDES
 from .opengo import column_key
 from .resample import SEQ_MODULO, Frame, FrameAssembler
-from .samples import FEATURES_PER_SIDE, SIDES, Sample
+from .samples import Sample
 from .serial_source import DEFAULT_QUEUE, RESET_BACKSTEP_US, ClockMapper, SerialGap, SourceStats
 
 MAX_RECORD_BYTES = 8192  # 51 numbers take about 500 bytes

@@ -8,7 +8,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .features import ACC, COP, FEATURES_PER_SIDE, FORCE, GYRO, PRESSURE
+# The layout is features.py's; its names stay importable from here for code written against this module.
+from .features import (  # noqa: F401
+    ACC,
+    COP,
+    FEATURES,
+    FEATURES_PER_SIDE,
+    FORCE,
+    GYRO,
+    PRESSURE,
+    SIDES,
+    side_offset,
+)
 
 
 @dataclass
