@@ -118,6 +118,11 @@ def _tail(reader: PoseReader, args: argparse.Namespace, out: TextIO) -> int:
         if reader.eof:
             return 0
         if len(batch.seq) == 0 and batch.lost == 0:
+            if stop_at is not None and time.monotonic() - last_progress > _STALL_CHECK_S:
+                # --no-follow and the header counts records that do not come: what is there was printed
+                print(f"s2m tail: {stop_at - reader.position} poses the header counts never appeared; "
+                      "stopping", file=sys.stderr)
+                return 0
             if time.monotonic() - last_progress > _STALL_CHECK_S:
                 if not reader.closed and not reader.writer_alive():
                     raise S2MError(

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import stat
 import sys
 import time
 import zlib
@@ -112,11 +113,17 @@ class PoseBatch(NamedTuple):
 def normalize_name(name: str) -> str:
     """The shared-memory name without its leading slash ('/poses' and 'poses' are one ring)."""
     bare = str(name).lstrip("/")
-    if not bare or "/" in bare or "\x00" in bare or len(bare) > 200:
+    if (not bare or "/" in bare or len(bare) > 200 or bare in (".", "..") or bare != bare.strip()
+            or any(ord(c) < 32 or ord(c) == 127 for c in bare)):
         raise S2MError(
-            f"ring name {name!r} is invalid: use 1-200 characters without '/' (a leading '/' is allowed)"
+            f"ring name {name!r} is invalid: use 1-200 printable characters without '/', not '.' or '..', "
+            "without leading or trailing spaces (a leading '/' is allowed)"
         )
     return bare
+
+
+class RingTruncated(S2MError):
+    """The ring's segment was cut shorter than its layout while mapped (by another process)."""
 
 
 _DEV_SHM = "/dev/shm"  # where Linux keeps POSIX shared memory (shm_open is an open() there)
@@ -135,14 +142,22 @@ class _Segment:
     def __init__(self, name: str) -> None:
         self._mmap: Optional[mmap.mmap] = None
         self._shm: Optional[shared_memory.SharedMemory] = None
+        self._fd: Optional[int] = None
+        self.name = name
         if os.path.isdir(_DEV_SHM):
-            fd = os.open(os.path.join(_DEV_SHM, name), os.O_RDONLY)
+            # O_NONBLOCK: a FIFO put in the ring's place must not block the open
+            fd = os.open(os.path.join(_DEV_SHM, name), os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
             try:
-                self.size = os.fstat(fd).st_size
+                st = os.fstat(fd)
+                if not stat.S_ISREG(st.st_mode):
+                    raise S2MError(f"{_DEV_SHM}/{name} is not a shared-memory segment: not an s2m pose ring")
+                self.size = st.st_size
                 if self.size:
                     self._mmap = mmap.mmap(fd, self.size, access=mmap.ACCESS_READ)
-            finally:
+            except BaseException:
                 os.close(fd)
+                raise
+            self._fd = fd  # kept: check_size() fstats it before the mapped pages are touched
             self.buf = memoryview(self._mmap if self._mmap is not None else b"")
         elif sys.version_info >= (3, 13):
             self._shm = shared_memory.SharedMemory(name=name, track=False)
@@ -154,6 +169,19 @@ class _Segment:
             self.size = self._shm.size
             self.buf = self._shm.buf
 
+    def check_size(self, needed: int) -> None:
+        """Refuse to go on if the segment was cut below `needed` bytes since it was mapped:
+        touching a mapped page past the end of the file would kill this process with SIGBUS."""
+        fd = self._fd if self._fd is not None else getattr(self._shm, "_fd", None)
+        if fd is None or fd < 0:
+            return
+        size = os.fstat(fd).st_size
+        if size < needed:
+            raise RingTruncated(
+                f"ring {self.name!r}: its shared-memory segment was cut to {size} bytes ({needed} needed) by "
+                "another process; the ring is unusable: restart its writer"
+            )
+
     def close(self) -> None:
         if self._shm is not None:
             self._shm.close()
@@ -161,6 +189,9 @@ class _Segment:
             self.buf.release()
             if self._mmap is not None:
                 self._mmap.close()
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 def _pid_alive(pid: int) -> bool:
@@ -240,6 +271,7 @@ class PoseWriter:
         self._one = np.zeros((), RECORD_DTYPE)
         self._one_raw = self._one.reshape(1).view(np.uint8)  # [320]
         self._one_bytes = memoryview(self._one_raw).cast("B")
+        self.repairs = 0  # times the segment was found cut short and restored
         self._initialize()
 
     def _initialize(self) -> None:
@@ -269,9 +301,28 @@ class PoseWriter:
         """Records written so far (the seq the next record gets)."""
         return self._next
 
+    def _check_segment(self) -> None:
+        """If another process cut the segment short, restore its size and header before writing
+        (a store past the end of the file would kill this process with SIGBUS); the records it
+        held are gone, readers attached to it stop with an error and can attach again."""
+        shm = self._shm
+        fd = getattr(shm, "_fd", -1)
+        if shm is None or fd < 0:
+            return
+        size = HEADER_SIZE + self.capacity * RECORD_SIZE
+        if os.fstat(fd).st_size >= size:
+            return
+        os.ftruncate(fd, size)
+        self._initialize()
+        self._views().write_count[0] = self._next
+        self.repairs += 1
+        print(f"ring {self.name!r}: its segment was cut by another process; restored it (the records it "
+              "held are lost, its readers must attach again)", file=sys.stderr)
+
     def write(self, joints: np.ndarray, root: np.ndarray, t: float, flags: int = 0) -> int:
         """Append one pose (joints [22, 3], root [3], t seconds); returns its seq."""
         v = self._views()
+        self._check_segment()
         joints = np.asarray(joints, np.float32)
         root = np.asarray(root, np.float32)
         if joints.shape != (JOINTS, 3) or root.shape != (3,):
@@ -314,6 +365,7 @@ class PoseWriter:
             raise S2MError(
                 f"ring {self.name!r}: t and flags must have {n} entries, got {t.shape} and {flags.shape}"
             )
+        self._check_segment()
         first = self._next
         # More than a ring's worth in one call: only the last `capacity` could survive anyway,
         # but every seq is still consumed so readers count them as lost, not as never written.
@@ -457,6 +509,8 @@ class PoseReader:
             self._shm = None
             raise
         self.capacity = int(header["capacity"])
+        self._needed = HEADER_SIZE + self.capacity * RECORD_SIZE
+        self._final: Optional[int] = None  # once closed: the count of records actually in the slots
         self.fps = float(header["fps"])
         self.writer_pid = int(header["writer_pid"])
         self.created_ns = int(header["created_ns"])
@@ -472,7 +526,7 @@ class PoseReader:
             views.closed,
         ):
             array.flags.writeable = False  # a reader must never disturb the writer
-        count = int(self._v.write_count[0])
+        count = self.written
         self._next = max(0, count - self.capacity) if start == "oldest" else count
         self.lost = 0  # total records this reader missed
         self.received = 0  # total records returned
@@ -494,13 +548,22 @@ class PoseReader:
 
     @property
     def written(self) -> int:
-        """Records the writer has written so far."""
-        return int(self._views().write_count[0])
+        """Records the writer has written so far (once the ring is closed, no more than its slots
+        hold: a header whose count runs ahead of the records never written is not believed)."""
+        v = self._views()
+        self._shm.check_size(self._needed)  # type: ignore[union-attr]
+        count = int(v.write_count[0])
+        if self._final is None and v.closed[0]:
+            ends = v.seq_end[v.seq_end != EMPTY]
+            self._final = int(ends.max()) + 1 if ends.size else 0
+        return count if self._final is None else min(count, self._final)
 
     @property
     def closed(self) -> bool:
         """The writer has closed the ring (more records may still be waiting to be read)."""
-        return bool(self._views().closed[0])
+        v = self._views()
+        self._shm.check_size(self._needed)  # type: ignore[union-attr]
+        return bool(v.closed[0])
 
     @property
     def eof(self) -> bool:
@@ -520,14 +583,15 @@ class PoseReader:
     def read_batch(self, max_records: Optional[int] = None) -> PoseBatch:
         """Like read(), as arrays: seq [n], t [n], joints [n, 22, 3], root [n, 3], flags [n]."""
         v = self._views()
-        count = int(v.write_count[0])
+        closed = self.closed  # before the count: a closed ring's count is final
+        count = self.written
         gaps: List[Tuple[int, int]] = []
         self._skip_to(count - self.capacity, gaps)
         end = count if max_records is None else min(count, self._next + max(0, int(max_records)))
         parts: List[np.ndarray] = []
         while self._next < end:
             step = min(end - self._next, _CHUNK)
-            got, stopped = self._read_chunk(v, self._next, step, gaps)
+            got, stopped = self._read_chunk(v, self._next, step, gaps, closed)
             parts.append(got)
             if stopped:
                 break
@@ -553,8 +617,9 @@ class PoseReader:
             self.lost += seq - self._next
             self._next = seq
 
-    def _read_chunk(self, v: _Views, first: int, count: int, gaps: List[Tuple[int, int]]):
-        """Copy records first..first+count-1 out; returns (good records, stopped early)."""
+    def _read_chunk(self, v: _Views, first: int, count: int, gaps: List[Tuple[int, int]], closed: bool = False):
+        """Copy records first..first+count-1 out; returns (good records, stopped early). In a closed
+        ring a record not visible yet never will be: it counts as lost instead of being waited for."""
         pieces = _slices(first % self.capacity, count, self.capacity)
         # Seqlock order: confirmations, then payloads, then claims (the writer's in reverse).
         ends = _gather([v.seq_end[p] for p in pieces], np.uint64)  # [count]
@@ -576,7 +641,7 @@ class PoseReader:
             state, record = ("lost", None) if overwritten[i] else self._reread(v, seq)
             if state == "ok":
                 copy[i] = record
-            elif state == "pending":
+            elif state == "pending" and not closed:
                 # Count published but record not visible yet (weak ordering): retry next read.
                 self._next = seq
                 return copy[:i][keep[:i]], True
