@@ -54,11 +54,13 @@ from .serial_source import DEFAULT_QUEUE, RESET_BACKSTEP_US, ClockMapper, Serial
 MAX_RECORD_BYTES = 8192  # 51 numbers take about 500 bytes
 MAX_JUMP_S = 5.0  # a timestamp this far ahead of the last one is a clock jump, not lost records
 SILENCE_S = 0.5  # no record for this long counts as a silence
-BURST_RECORDS = 8  # this many records within BURST_WALL_S spanning over BURST_SPAN_S: a burst
+BURST_RECORDS = 16  # this many records within BURST_WALL_S spanning over BURST_SPAN_S: a burst
 BURST_WALL_S = 0.005
-BURST_SPAN_S = 0.04
+BURST_SPAN_S = 0.25
 READ_TIMEOUT_S = 0.05  # how long a read waits: the stop/close latency
 RECV_BUFFER = 4 << 20  # socket receive buffer: seconds of stream while the consumer is busy
+MAX_TIME_US = 2.0 ** 53  # timestamps beyond this (285 years) are refused
+MAX_GAPS = 10_000  # gap records kept (the oldest are forgotten)
 UNIT_STEPS = 4  # timestamp steps looked at to tell the unit of a bare `timestamp`
 PERIOD_STEPS = 64  # recent steps the tick period is the median of
 
@@ -192,11 +194,13 @@ class NetStats(SourceStats):
         return self.undecodable + self.malformed + self.wrong_count + self.too_long
 
     def note(self) -> str:
-        """The status line's part about bad input (empty when there was none)."""
-        parts = [f"{name.replace('_', ' ')} {getattr(self, name)}" for name in
-                 ("undecodable", "malformed", "wrong_count", "too_long", "nonfinite", "stale", "jumps", "bursts",
-                  "silences") if getattr(self, name)]
-        return ("bad input: " + ", ".join(parts)) if parts else ""
+        """The status line's part about bad input and the network's pace (empty when nothing happened)."""
+        bad = [f"{name.replace('_', ' ')} {getattr(self, name)}" for name in
+               ("undecodable", "malformed", "wrong_count", "too_long", "nonfinite", "stale", "jumps")
+               if getattr(self, name)]
+        pace = [f"{name} {getattr(self, name)}" for name in ("bursts", "silences") if getattr(self, name)]
+        parts = ([f"bad input: {', '.join(bad)}"] if bad else []) + ([f"network: {', '.join(pace)}"] if pace else [])
+        return " · ".join(parts)
 
 
 def parse_url(url: str) -> Tuple[str, str, int]:
@@ -230,7 +234,7 @@ class _Stream:
         self._pending: Dict[str, str] = {}  # side -> why its next sample follows a gap
         self._arrivals: Deque[Tuple[float, float]] = collections.deque(maxlen=BURST_RECORDS)
         self._in_burst = False
-        self.gaps: List[SerialGap] = []
+        self.gaps: Deque[SerialGap] = collections.deque(maxlen=MAX_GAPS)
         self.url = ""
 
     def feed(self, data: bytes, now: float) -> List[Sample]:
@@ -265,7 +269,11 @@ class _Stream:
         if not math.isfinite(t):
             s.nonfinite += 1
             return []
-        features = values[self.columns.feature_index].astype(np.float32)  # [2, 25]
+        if not abs(t) * (self.unit_us or 1.0) < MAX_TIME_US:
+            s.malformed += 1  # no clock reads this: the integer timeline would overflow
+            return []
+        with np.errstate(over="ignore"):  # beyond float32 becomes inf: counted as nonfinite below
+            features = values[self.columns.feature_index].astype(np.float32)  # [2, 25]
         present: List[bool] = []
         for row, side in enumerate(SIDES):
             finite = np.isfinite(features[row])

@@ -423,6 +423,9 @@ def _split_lines(data: bytes, number: int) -> Tuple[List[str], List[int]]:
 def _plain_rows(data: bytes, layout: _Layout) -> Optional[np.ndarray]:
     """The used columns of a block of plain rows (no comment, blank or short lines) at C speed,
     straight from the bytes; None when the block needs a closer look."""
+    if b"\r" in data:
+        data = data.replace(b"\r\n", b"\n")  # Windows line ends (the OpenGo software's)
+        data = data[:-1] if data.endswith(b"\r") else data  # the block's last line (its newline is cut)
     if not data or b"\r" in data or data[:1] == b"#" or b"\n#" in data or b"\n\n" in data:
         return None
     if data.count(b"\t") != (data.count(b"\n") + 1) * (len(layout.names) - 1):

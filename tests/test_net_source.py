@@ -164,7 +164,8 @@ def test_fuzz_hostile_datagrams_are_counted_and_never_delivered() -> None:
     """Generated datagrams of every bad kind among good records; the counts are exact and every
     delivered sample is a good one, finite, in time order."""
     rng = random.Random(2024)
-    kinds = ["good", "undecodable", "malformed", "wrong_count", "too_long", "nonfinite_side", "nan_time", "empty"]
+    kinds = ["good", "undecodable", "malformed", "wrong_count", "too_long", "nonfinite_side", "nan_time", "empty",
+             "huge_time", "huge_value"]
     plan = [rng.choice(kinds) for _ in range(2000)]
     expected = {k: plan.count(k) for k in kinds}
     good_t = []
@@ -196,26 +197,36 @@ def test_fuzz_hostile_datagrams_are_counted_and_never_delivered() -> None:
                 tokens = good.split()
                 tokens[0] = rng.choice([b"nan", b"inf"])
                 data = b" ".join(tokens)
+            elif kind == "huge_time":
+                tokens = good.split()
+                tokens[0] = rng.choice([b"1e300", b"-9e18", b"123456789012345678901234567890"])
+                data = b" ".join(tokens)
+            elif kind == "huge_value":  # finite as text, beyond float32
+                tokens = good.split()
+                tokens[rng.randrange(1, len(tokens))] = rng.choice([b"1e39", b"-3.5e38"])
+                data = b" ".join(tokens)
             else:
                 data = rng.choice([b"", b"   ", b"\n\n"])
             tx.sendto(data, src.address)
             if k % 200 == 0:
                 time.sleep(0.005)
-        # a burst: records spanning 200 ms sent at once, after a silence of 0.7 s
+        # a burst: records spanning 400 ms sent at once, after a silence of 0.7 s
         time.sleep(0.7)
-        for j in range(20):
+        for j in range(40):
             t_ms += 10.0
             tx.sendto(record(t_ms, features(j), features(j)), src.address)
             good_t.append(t_ms)
         got = drain(src)
         stats = src.stats()
-    assert stats.undecodable == expected["undecodable"] and stats.malformed == expected["malformed"]
+    assert stats.undecodable == expected["undecodable"]
+    assert stats.malformed == expected["malformed"] + expected["huge_time"]
     assert stats.wrong_count == expected["wrong_count"] and stats.too_long == expected["too_long"]
     # one bad value withholds one side; a bad timestamp withholds the record
-    assert stats.nonfinite == expected["nonfinite_side"] + expected["nan_time"]
-    assert stats.records == len(plan) + 20 - expected["empty"]  # blank datagrams hold no record
+    assert stats.nonfinite == expected["nonfinite_side"] + expected["nan_time"] + expected["huge_value"]
+    assert stats.records == len(plan) + 40 - expected["empty"]  # blank datagrams hold no record
     assert stats.bursts >= 1 and stats.silences >= 1 and stats.silent_s >= 0.6
-    assert len(got) == 2 * len(good_t) + expected["nonfinite_side"]  # the other side of such a record is good
+    # the other side of a record with one bad value is good
+    assert len(got) == 2 * len(good_t) + expected["nonfinite_side"] + expected["huge_value"]
     assert all(np.isfinite(s.features()).all() for s in got)
     by_side = {side: [s.t_us for s in got if s.side == side] for side in "LR"}
     assert all(all(b > a for a, b in zip(t, t[1:])) for t in by_side.values())
