@@ -11,7 +11,7 @@ from typing import List
 
 import numpy as np
 import pytest
-from conftest import require_torch, shared_path
+from conftest import shared_path
 
 from firmware_bridge.frames import FramePipeline, fill_gaps, frame_table, stream_frames
 from firmware_bridge.imu_frame import samples_to_world
@@ -22,6 +22,7 @@ from s2m_embedded import S2MError, load_model
 from s2m_embedded.bvh import read_bvh
 from s2m_embedded.inputs import load_input
 from s2m_embedded.outputs import StreamingOutputs, read_spool
+from s2m_embedded.random_bundle import model_config, random_bundle
 from s2m_embedded.replay import reconstruct_windows
 from s2m_embedded.sequence import Motion, reconstruct
 from s2m_embedded.session_file import SessionRecorder, read_session
@@ -33,16 +34,11 @@ CLI = [sys.executable, "-m", "s2m_embedded.cli", "replay"]
 
 @pytest.fixture(scope="module")
 def bundle(tmp_path_factory) -> Path:
-    """A tiny random model: W 20, T 8."""
-    require_torch()
-    from weights_tools.convert import convert
-    from weights_tools.random_model import make_model_dir
-
-    root = tmp_path_factory.mktemp("replay_model")
-    d = make_model_dir(root / "m", hidden_dim=32, num_layers=1, transformer_n_heads=2, transformer_d_ff=48,
-                       input_T=20, diffusion_T=8, seed=0)
-    convert(d, root / "m.s2m.npz")
-    return root / "m.s2m.npz"
+    """A tiny random model: W 20, T 8 (no torch needed)."""
+    config = model_config(hidden_dim=32, num_layers=1, transformer_n_heads=2, transformer_d_ff=48, input_T=20,
+                          diffusion_T=8)
+    return random_bundle(tmp_path_factory.mktemp("replay_model") / "m.s2m.npz", config, seed=0, scale=0.1,
+                         random_normalizer=True)
 
 
 @pytest.fixture(scope="module")

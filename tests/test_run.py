@@ -14,13 +14,14 @@ from typing import List, Tuple
 
 import numpy as np
 import pytest
-from conftest import require_torch, shared_path
+from conftest import shared_path
 
 from s2m_embedded import load_model
 from s2m_embedded.bvh import read_bvh
 from s2m_embedded.inputs import load_input
 from s2m_embedded.live import AdaptiveReconstructor, StepGovernor
 from s2m_embedded.outputs import FLAG_STEPS_CHANGED
+from s2m_embedded.random_bundle import model_config, random_bundle
 from s2m_embedded.sequence import Motion, Reconstructor
 
 WALK = "opengo_walk_normal.txt"
@@ -28,20 +29,15 @@ CLI = [sys.executable, "-m", "s2m_embedded.cli"]
 
 
 def _model(root: Path, diffusion_T: int) -> Path:
-    from weights_tools.convert import convert
-    from weights_tools.random_model import make_model_dir
-
-    d = make_model_dir(root / f"m{diffusion_T}", hidden_dim=32, num_layers=1, transformer_n_heads=2,
-                       transformer_d_ff=48, input_T=20, diffusion_T=diffusion_T, seed=diffusion_T)
-    out = root / f"m{diffusion_T}.s2m.npz"
-    convert(d, out)
-    return out
+    config = model_config(hidden_dim=32, num_layers=1, transformer_n_heads=2, transformer_d_ff=48, input_T=20,
+                          diffusion_T=diffusion_T)
+    return random_bundle(root / f"m{diffusion_T}.s2m.npz", config, seed=diffusion_T, scale=0.1,
+                         random_normalizer=True)
 
 
 @pytest.fixture(scope="module")
 def bundles(tmp_path_factory) -> dict:
     """Tiny random models (W 20): T 8, and T 64 to fall behind with."""
-    require_torch()
     root = tmp_path_factory.mktemp("run_models")
     return {8: _model(root, 8), 64: _model(root, 64)}
 
