@@ -4,7 +4,8 @@
 
 1. Held-out synthetic clips (plain integer seeds 7001, 7002, ...; the tests use 9001+): walking
    schedules (stand, walk, turn, walk, stop) with the generator's sensor noise, biases,
-   quantisation and left/right mounting, fed through the real input path (raw IMU-frame samples).
+   quantisation, in-shoe residual pressure and left/right mounting, fed through the real input
+   path (raw IMU-frame samples).
    Prints the event errors (median |error|, target <= 20 ms), stride length errors and walking
    distance errors (target <= 3 %) against the clips' own motion (firmware_bridge.gait_truth).
    Random schedules with jogging and side steps are printed apart (no target).
@@ -60,8 +61,8 @@ def synthetic(n_clips: int, seconds: float, random_schedule: bool) -> bool:
     all_dist: List[float] = []
     for k in range(n_clips):
         seed = (8001 if random_schedule else 7001) + k
-        clip = make_clip(seconds, seed) if random_schedule else make_clip(segments=walking_schedule(seconds),
-                                                                          seed=seed)
+        schedule = None if random_schedule else walking_schedule(seconds)
+        clip = make_clip(seconds, seed, segments=schedule, residual_pressure=True)
         report = analyse(clip_series(clip))
         e = compare(report, clip.t_100, clip.contact_100, clip.imu_pos_100)
         ev = np.concatenate([e.event_errors_ms["IC"], e.event_errors_ms["TO"]])

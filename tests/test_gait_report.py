@@ -35,7 +35,7 @@ def clip_series(clip) -> dict:
 
 @pytest.fixture(scope="module")
 def clip():
-    return make_clip(segments=SCHEDULE, seed=9001)
+    return make_clip(segments=SCHEDULE, seed=9001, residual_pressure=True)
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def test_standing_load_is_body_weight(clip, clip_report):
 
 
 def test_standing_only_gives_no_events():
-    still = make_clip(segments=[("stand", 6.0)], seed=9002)
+    still = make_clip(segments=[("stand", 6.0)], seed=9002, residual_pressure=True)
     report = analyse(clip_series(still))
     assert report.steps == []
     for foot in report.events.feet.values():
@@ -74,6 +74,20 @@ def test_standing_only_gives_no_events():
     assert report.walking_distance_m < 0.05
     assert report.mean_speed_m_s is None
     assert all(v is None for k, v in report.timing.items() if k != "strides")
+
+
+def test_generator_reads_like_a_real_insole(clip):
+    """Raw IMU-frame samples at 100 Hz, both mountings, and a few newtons of in-shoe pressure in swing."""
+    raw = clip.insole_100_imu_frame
+    assert np.allclose(np.diff(clip.t_100), 0.01)
+    for i in range(2):
+        still = clip.contact_100[:, i] & (np.linalg.norm(raw[:, 25 * i + 19:25 * i + 22], axis=1) < 5)
+        assert np.linalg.norm(raw[still, 25 * i + 16:25 * i + 19].mean(axis=0)) == pytest.approx(1.0, abs=0.03)
+        assert raw[still, 25 * i + 18].mean() > 0.9  # z up out of the sole at rest, as the real walks
+        swing = raw[~clip.contact_100[:, i], 25 * i + 22]
+        assert 0 < np.percentile(swing, 90) < 25 and np.median(swing) < 8
+    plain = make_clip(segments=[("walk", 3.0)], seed=9004)
+    assert np.all(plain.insole_100_imu_frame[~plain.contact_100[:, 0], 22] == 0)
 
 
 def test_timing_fractions_are_consistent(clip_report):
@@ -248,9 +262,11 @@ def test_cli_on_a_generated_session_file(tmp_path, clip, clip_report):
     path = tmp_path / "session.txt"
     recorder = SessionRecorder(path, {"Port": "synthetic"})
     offset_us = 12_340_000
-    for sample in clip.samples():
+    lost = np.random.default_rng(5).random(2 * len(clip.t_100)) < 0.02  # 2 % of the samples never arrive
+    for sample, gone in zip(clip.samples(), lost):
         sample.t_us += offset_us
-        recorder.add(sample)
+        if not gone:
+            recorder.add(sample)
     recorder.close()
     done = cli(str(path), "--json")
     assert done.returncode == 0, done.stderr
@@ -260,7 +276,8 @@ def test_cli_on_a_generated_session_file(tmp_path, clip, clip_report):
     ic = np.array([s["initial_contact_s"] for s in doc["steps"]])
     assert ic.min() > offset_us * 1e-6  # the recording's own time column
     ours = np.sort([s.initial_contact_s for s in clip_report.steps]) + offset_us * 1e-6
-    np.testing.assert_allclose(np.sort(ic), ours, atol=1e-3)
+    assert len(ic) == len(ours)
+    np.testing.assert_allclose(np.sort(ic), ours, atol=0.011)  # a lost sample moves an event by < 1 sample
 
 
 def test_cli_plot(tmp_path):

@@ -295,7 +295,7 @@ def test_gyro_integrates_back_to_the_foot_orientation(mixed, walk):
             if side == "L":
                 rate = rate * [-1.0, 1.0, -1.0]  # mirrored frame: an axial vector flips x and z
             rot = clip.imu_rot_100[:, f].astype(np.float64)
-            steps = rodrigues(rate * 0.01)
+            steps = rodrigues(0.5 * (rate[:-1] + rate[1:]) * 0.01)  # instantaneous samples: trapezoid
             for start in range(0, len(rot) - span, span):
                 est = [rot[start]]
                 for n in range(start, start + span):

@@ -15,8 +15,12 @@ Sensor model, per foot (facts read off the shared Moticon recordings):
   insole. The left insole reports a mirror image (y to the right: its acceleration y and its
   angular rate x and z change sign), which is why REFERENCE §1 negates the left local Y before
   rotating. The insole is pitched toe-down by the shoe's heel drop, so x reads about -0.2 g at rest.
+- Sampling: acceleration and angular rate are instantaneous samples at the device rate (central
+  differences of the IMU's motion), as a real IMU's are.
 - Noise: accelerometer 0.01 g white + a per-clip bias, quantised to 1/2048 g; gyro 0.5 deg/s
-  white + a bias up to 1 deg/s, quantised to 0.07 deg/s; pressures quantised to 0.25 N/cm².
+  white + a bias up to 1 deg/s, quantised to 0.07 deg/s; pressures quantised to 0.25 N/cm²
+  (the shared walks are quieter: 0.003 g and 0.1-0.2 deg/s at rest). Optionally the in-shoe
+  residual pressure of an unloaded insole (`residual_pressure`).
 """
 from __future__ import annotations
 
@@ -167,7 +171,8 @@ def _quantise(x: np.ndarray, step: float) -> np.ndarray:
     return np.round(x / step) * step
 
 
-def _sensor_frames(motion: gait.GaitMotion, rng: np.random.Generator, n100: int, noise: bool) -> dict:
+def _sensor_frames(motion: gait.GaitMotion, rng: np.random.Generator, n100: int, noise: bool,
+                   residual: bool = False) -> dict:
     """Insole readings at the 100 Hz sample times (and one sample either side for derivatives)."""
     i0 = gait.LEAD_S * gait.GRID_HZ
     idx = i0 + _DECIM_100 * np.arange(-1, n100 + 1)  # samples -1 .. N
@@ -184,8 +189,11 @@ def _sensor_frames(motion: gait.GaitMotion, rng: np.random.Generator, n100: int,
     ]
     rot = np.stack([motion.foot_rot[idx, f] @ mounts[f] @ _IMU_AXES for f in range(2)], 1)  # [N+2, 2, 3, 3]
     acc_world = (pos[2:] - 2 * pos[1:-1] + pos[:-2]) / (h * h) / gait.GRAVITY  # [N, 2, 3] g
-    rel = np.einsum("nfji,nfjk->nfik", rot[1:-1], rot[2:])  # R[n]^T R[n+1]
-    rate = np.degrees(so3_log(rel)) / h  # [N, 2, 3] deg/s, mean rate over the next sample interval
+    rel = np.einsum("nfji,nfjk->nfik", rot[:-1], rot[1:])  # R[n-1]^T R[n], samples 0 .. N
+    step = np.degrees(so3_log(rel)) / h  # [N + 1, 2, 3] deg/s, mean rate over each sample interval
+    # A gyro samples the rate at the instant, as the accelerometer's central difference does: the
+    # mean of the intervals either side (the interval ahead alone would lead by half a sample).
+    rate = 0.5 * (step[:-1] + step[1:])  # [N, 2, 3]
     specific = acc_world.copy()
     specific[..., 1] += 1.0  # an accelerometer feels the floor pushing up: +1 g at rest
     acc_imu = np.einsum("nfji,nfj->nfi", rot[1:-1], specific)
@@ -208,6 +216,9 @@ def _sensor_frames(motion: gait.GaitMotion, rng: np.random.Generator, n100: int,
             p = p + np.where(p > 0.1, rng.normal(0.0, 0.12, p.shape), 0.0)
             acc = acc + rng.normal(0.0, 0.01, acc.shape) + rng.uniform(-0.01, 0.01, 3)
             gyro = gyro + rng.normal(0.0, 0.5, gyro.shape) + rng.uniform(-1.0, 1.0, 3)
+        if residual:
+            # the shoe and sock press a few cells lightly whatever the load, swing included
+            p = p + np.maximum(rng.normal(-0.1, 0.12, p.shape), 0.0)
         p = np.maximum(_quantise(p, PRESSURE_STEP), 0.0)
         force, cop = force_and_cop(p, area)
         o = f * FEATURES_PER_SIDE
@@ -237,7 +248,7 @@ def _rng(seed: Union[int, Sequence[int]]) -> np.random.Generator:
 
 def make_clip(duration_s: float = 60.0, seed: Union[int, Sequence[int]] = 0, *,
               segments: Optional[Sequence[gait.SegmentSpec]] = None, height: Optional[float] = None,
-              noise: bool = True) -> SyntheticClip:
+              noise: bool = True, residual_pressure: bool = False) -> SyntheticClip:
     """A synthetic recording: same seed, same clip.
 
     segments: None for a random sequence lasting duration_s, or a list of `gait.Segment` /
@@ -245,6 +256,9 @@ def make_clip(duration_s: float = 60.0, seed: Union[int, Sequence[int]] = 0, *,
     speeds); then the clip lasts their total and duration_s is ignored.
     height: body height in m (random in 1.55..1.95 when None). noise=False leaves out the random
     sensor noise and biases (readings are still quantised like the device's).
+    residual_pressure: add the in-shoe residual pressure real insoles read with the foot off the
+    ground (a cell or two at 0.25 N/cm², a few newtons in all; the shared walks read 0-10 N in
+    swing), so that 'no load' is not exactly zero.
     """
     rng = _rng(seed)
     body = gait.make_body(rng, height)
@@ -258,7 +272,7 @@ def make_clip(duration_s: float = 60.0, seed: Union[int, Sequence[int]] = 0, *,
     motion = gait.make_motion(plan, duration_s, body, rng)
     n100 = int(round(duration_s * DEVICE_HZ))
     n30 = int(round(duration_s * MODEL_HZ))
-    sensors = _sensor_frames(motion, rng, n100, noise)
+    sensors = _sensor_frames(motion, rng, n100, noise, residual_pressure)
 
     i0 = gait.LEAD_S * gait.GRID_HZ
     i100 = i0 + _DECIM_100 * np.arange(n100)
