@@ -428,9 +428,17 @@ def _plain_rows(data: bytes, layout: _Layout) -> Optional[np.ndarray]:
         data = data[:-1] if data.endswith(b"\r") else data  # the block's last line (its newline is cut)
     if not data or b"\r" in data or data[:1] == b"#" or b"\n#" in data or b"\n\n" in data:
         return None
-    if data.count(b"\t") != (data.count(b"\n") + 1) * (len(layout.names) - 1):
+    if not _cells_fit(data.count(b"\t"), data.count(b"\n") + 1, layout,
+                      lambda: max(line.count(b"\t") for line in data.split(b"\n"))):
         return None
     return _load_numbers(data, layout)
+
+
+def _cells_fit(tabs: int, lines: int, layout: _Layout, most_tabs: Callable[[], int]) -> bool:
+    """No row has more cells than the '# time' line names (rows with fewer, their trailing cells
+    left out, are fine as long as the used columns are there: loadtxt checks that)."""
+    full = lines * (len(layout.names) - 1)
+    return tabs == full or (tabs < full and most_tabs() <= len(layout.names) - 1)
 
 
 def _load_numbers(data: bytes, layout: _Layout) -> Optional[np.ndarray]:
@@ -450,7 +458,8 @@ def _load_numbers(data: bytes, layout: _Layout) -> Optional[np.ndarray]:
 
 def _parse_fast(lines: List[str], layout: _Layout) -> Optional[np.ndarray]:
     """Like `_plain_rows` for lines already split out of a block (comment or blank lines removed)."""
-    if sum(line.count("\t") for line in lines) != len(lines) * (len(layout.names) - 1):
+    counts = [line.count("\t") for line in lines]
+    if not _cells_fit(sum(counts), len(lines), layout, lambda: max(counts)):
         return None
     return _load_numbers("\n".join(lines).encode("utf-8"), layout)
 

@@ -212,3 +212,19 @@ def test_a_large_export_is_read_with_flat_memory(recordings_dir: Path, tmp_path:
     assert n_small == 1695 and n_big > 50 * n_small and n_big <= rows
     table_mb = n_big * 220 / 2**20  # what holding the rows would take
     assert big_mb - small_mb < 60 and big_mb < 300, (small_mb, big_mb, table_mb)
+
+
+def test_rows_that_leave_out_trailing_empty_cells(recordings_dir: Path, tmp_path: Path) -> None:
+    meta, names, rows = split_export(recordings_dir / NORMAL)
+    names = names + ["Left Events label[]", "Left Events[]", "Notes[]"]
+    ragged = []
+    for i, r in enumerate(rows):
+        cells = list(r) + (["Event", str(i), "a note"] if i % 100 == 7 else [])
+        while cells and not cells[-1]:
+            cells.pop()  # an exporter that stops at a row's last value
+        ragged.append(cells)
+    rec, plain = read_opengo(write_export(tmp_path / "ragged.txt", meta, names, ragged)), read_opengo(
+        recordings_dir / NORMAL)
+    assert np.array_equal(rec.raw, plain.raw) and np.array_equal(rec.valid, plain.valid)
+    assert [e.value for e in rec.events] == [float(i) for i in range(7, len(rows), 100)]
+    assert np.array_equal(rec.extra["right steps[]"], plain.extra["right steps[]"], equal_nan=True)
