@@ -17,6 +17,9 @@ import os
 from pathlib import Path
 from typing import Dict, Optional
 
+import numpy as np
+
+from firmware_bridge.errors import BridgeError
 from firmware_bridge.gait_report import GaitReport, InsoleSeries, analyse, series_from_recording
 from firmware_bridge.opengo import read_opengo
 
@@ -43,6 +46,21 @@ def load_series(path: Path) -> Dict[str, InsoleSeries]:
     if _is_session_file(path):
         return series_from_recording(read_session_table(path)[0])
     return series_from_recording(read_opengo(path, fill="keep", trim=False))
+
+
+def distance_line(path: Path, kind: str, root: np.ndarray) -> str:
+    """`s2m replay`'s comparison: the reconstruction's root path on the floor beside the distance
+    the insoles' own gait report measures (device-rate samples: OpenGo exports and session files)."""
+    floor = np.asarray(root, np.float64).reshape(-1, 3)[:, [0, 2]]
+    root_path = float(np.linalg.norm(np.diff(floor, axis=0), axis=1).sum())
+    if kind not in ("opengo", "session"):
+        return f"root path {root_path:.2f} m (an .npz has no device-rate samples for the insoles' own distance)"
+    try:
+        report = analyse(load_series(path))
+    except (BridgeError, S2MError) as e:
+        return f"root path {root_path:.2f} m; insoles' distance not measured ({e})"
+    return (f"root path {root_path:.2f} m; insoles (s2m gait): {report.walking_distance_m:.2f} m walked in "
+            f"{len(report.steps)} steps")
 
 
 def _fmt(x: Optional[float], spec: str) -> str:

@@ -32,6 +32,7 @@ from .cli_args import (
     model_path,
     resolve_sampling,
 )
+from .cmd_gait import distance_line
 from .errors import S2MError
 from .inputs import ReplayInput, load_input
 from .metrics import compute_metrics, format_metrics
@@ -172,6 +173,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"s2m replay: {path.name}: {F} frames ({duration:.2f} s at 30 Hz), {motion.info['windows']} windows "
           f"x {steps} steps ({args.sampler}, w {args.w:g}) in {wall:.2f} s = {duration / max(wall, 1e-9):.1f}x "
           f"real time", file=err)
+    print(f"s2m replay: {distance_line(path, data.kind, motion.root)}", file=err)
     if frames.dropped or frames.held:
         print(f"s2m replay: input: {frames.dropped} leading frames without both insoles dropped, "
               f"{frames.held} frames with a silent insole held", file=err)

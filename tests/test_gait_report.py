@@ -332,3 +332,17 @@ def test_report_json_has_no_nan(clip_report):
     assert "NaN" not in text
     assert math.isfinite(doc["walking_distance_m"])
     assert gait_timing(clip_report.events)["strides"] == clip_report.timing["strides"]
+
+
+def test_replay_prints_the_insoles_distance_beside_the_root_path(tmp_path):
+    from s2m_embedded.random_bundle import model_config, random_bundle
+
+    config = model_config(hidden_dim=16, num_layers=1, transformer_n_heads=2, transformer_d_ff=24, input_T=20,
+                          diffusion_T=2)
+    bundle = random_bundle(tmp_path / "m.s2m.npz", config, seed=0, scale=0.1, random_normalizer=True)
+    path = shared_path("recordings", "opengo_walk_fast.txt")
+    done = subprocess.run([sys.executable, "-m", "s2m_embedded.cli", "replay", str(path), "--model", str(bundle),
+                           "--steps", "1", "--quiet"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    line = next(x for x in done.stderr.splitlines() if "root path" in x)
+    assert "insoles (s2m gait): 10.15 m walked in 12 steps" in line, line
