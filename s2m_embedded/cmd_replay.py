@@ -166,9 +166,10 @@ def run(args: argparse.Namespace) -> int:
     steps = int(motion.info["steps"])
     metrics = compute_metrics(motion.global_joints, data.truth, FPS) if data.truth is not None else None
     events = event_records(data.events, frames.t_s, FPS) if data.events else None
+    failed: Dict[Path, str] = {}
     written = write_outputs(outputs, motion, config=_config(args, model, model_file, data, steps),
                             insole=frames.features, flags=frames.flags, t=frames.t_s,
-                            skeleton=args.skeleton, metrics=metrics, events=events)
+                            skeleton=args.skeleton, metrics=metrics, events=events, failed=failed)
     duration = F / FPS
     print(f"s2m replay: {path.name}: {F} frames ({duration:.2f} s at 30 Hz), {motion.info['windows']} windows "
           f"x {steps} steps ({args.sampler}, w {args.w:g}) in {wall:.2f} s = {duration / max(wall, 1e-9):.1f}x "
@@ -184,4 +185,6 @@ def run(args: argparse.Namespace) -> int:
     if metrics is not None:
         print(f"s2m replay: vs ground truth: {format_metrics(metrics)}", file=err)
         print(json.dumps({"metrics": metrics}), file=sys.stdout)
-    return 0
+    for p, reason in failed.items():
+        print(f"s2m replay: error: output {p} failed ({reason}); the other outputs were written", file=err)
+    return 1 if failed else 0

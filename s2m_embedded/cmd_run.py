@@ -157,10 +157,10 @@ def run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         ring = PoseWriter(args.ring, args.ring_capacity, fps=FPS) if args.ring else None
-        outputs = StreamingOutputs(outputs_paths, fps=FPS, config=config, skeleton=args.skeleton) \
-            if outputs_paths else None
-        recorder = SessionRecorder(args.record, _meta(args, model_file, recon.steps, clock, gain)) \
-            if args.record else None
+        outputs = StreamingOutputs(outputs_paths, fps=FPS, config=config, skeleton=args.skeleton,
+                                   report=lambda line: printer(f"error: {line}")) if outputs_paths else None
+        recorder = SessionRecorder(args.record, _meta(args, model_file, recon.steps, clock, gain),
+                                   report=lambda line: printer(f"error: {line}")) if args.record else None
         source = SerialSource(args.port, url_right=args.port_right, baudrate=args.baud, clock=clock,
                               reconnect=True)
         frames: queue.Queue[Any] = queue.Queue()
@@ -195,7 +195,12 @@ def run(args: argparse.Namespace) -> int:
         if reader.error is not None:
             e = reader.error
             raise S2MError(f"input stopped: {e}") if not isinstance(e, S2MError) else e
-        return 0
+        failures = dict(outputs.failed) if outputs is not None else {}
+        if recorder is not None and recorder.failed is not None:
+            failures[recorder.partial] = recorder.failed
+        for path, reason in failures.items():
+            printer(f"error: {path} failed ({reason}); the other outputs are complete")
+        return 1 if failures else 0
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -228,7 +233,9 @@ def _summary(printer: Printer, signalled: List[str], reader: InputThread, source
                 "(they are in the --record file, if any)")
     if written:
         printer(f"wrote {', '.join(str(p) for p in written)}")
-    if recorder is not None:
+    if recorder is not None and recorder.failed is None:
         printer(f"recorded {recorder.samples} samples to {recorder.path}")
+    elif recorder is not None:
+        printer(f"recording failed ({recorder.failed}): {recorder.partial} holds {recorder.held()} samples")
     if ring is not None:
         printer(f"ring {ring.name!r} closed after {publisher.published} poses")

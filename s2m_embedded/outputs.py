@@ -26,8 +26,9 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, TextIO, Union
+from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 
@@ -182,21 +183,30 @@ def write_outputs(paths: Sequence[Union[str, Path]], motion: Motion, *, config: 
                   insole: Optional[np.ndarray] = None, flags: Optional[np.ndarray] = None,
                   t: Optional[np.ndarray] = None, skeleton: SkeletonArg = None,
                   metrics: Optional[Dict[str, float]] = None,
-                  events: Optional[Sequence[Dict[str, Any]]] = None) -> List[Path]:
-    """Write `motion` to every path, the format chosen by its extension; returns the paths.
+                  events: Optional[Sequence[Dict[str, Any]]] = None,
+                  failed: Optional[Dict[Path, str]] = None) -> List[Path]:
+    """Write `motion` to every path, the format chosen by its extension; returns the paths written.
 
     `events` (`event_records`) go into the `.npz` (`events`, JSON text) and onto their frames'
-    `.jsonl` lines."""
+    `.jsonl` lines. With `failed` (a dict), an output that cannot be written (a full disk) is
+    recorded there with its reason and the others are still written; without, the error is raised."""
     written = []
     for p in paths:
         path = Path(p)
         kind = output_kind(path)
-        if kind == "npz":
-            write_npz(path, motion, config=config, insole=insole, flags=flags, t=t, metrics=metrics, events=events)
-        elif kind == "jsonl":
-            write_jsonl(path, motion, flags=flags, t=t, events=events)
-        else:
-            write_bvh(path, motion.global_joints, fps=motion.fps, skeleton=skeleton)
+        try:
+            if kind == "npz":
+                write_npz(path, motion, config=config, insole=insole, flags=flags, t=t, metrics=metrics,
+                          events=events)
+            elif kind == "jsonl":
+                write_jsonl(path, motion, flags=flags, t=t, events=events)
+            else:
+                write_bvh(path, motion.global_joints, fps=motion.fps, skeleton=skeleton)
+        except (OSError, S2MError) as e:
+            if failed is None:
+                raise
+            failed[path] = getattr(e, "strerror", None) or str(e)
+            continue
         written.append(path)
     return written
 
@@ -205,104 +215,122 @@ class StreamingOutputs:
     """The files of a live session: poses are appended as they come, the files finalised on close().
 
     `.jsonl` outputs are written line by line to `OUT.jsonl.partial`; `.npz` and `.bvh` need the whole
-    clip (a BVH's floor height, an npz's arrays), so their poses go to one binary spool
-    (`FIRST.partial`, records of SPOOL_DTYPE) that close() converts. close() renames or converts
-    every `.partial` into its final name and removes the spool; a killed session leaves only
+    clip (a BVH's floor height, an npz's arrays), so each one's poses go to its own binary spool
+    (`OUT.partial`, records of SPOOL_DTYPE) that close() converts. close() renames or converts
+    every `.partial` into its final name and removes the spools; a killed session leaves only
     `.partial` files.
+
+    Outputs fail alone: a write that fails (a full disk, a folder removed) is reported once with
+    its path (`report`), that output is dropped (its `.partial` stays, never renamed) and the
+    others go on. `failed` maps each failed output to its reason.
     """
 
     def __init__(self, paths: Sequence[Union[str, Path]], *, fps: float, config: Dict[str, Any],
-                 skeleton: SkeletonArg = None) -> None:
+                 skeleton: SkeletonArg = None, report: Optional[Callable[[str], None]] = None) -> None:
         self.paths = check_outputs(paths)
         self.fps = float(fps)
         self.config = config
         self.skeleton = skeleton
         self.frames = 0
-        self._jsonl: Dict[Path, TextIO] = {}
-        self._spool_path: Optional[Path] = None
-        self._spool: Optional[Any] = None
+        self.failed: Dict[Path, str] = {}
+        self._report = report or (lambda line: print(line, file=sys.stderr, flush=True))
+        self._files: Dict[Path, Any] = {}  # output -> its open .partial (text for jsonl, spool otherwise)
         self._closed = False
         try:
             for path in self.paths:
                 if output_kind(path) == "jsonl":
-                    self._jsonl[path] = open(_partial(path), "w", encoding="utf-8", newline="\n")
-                elif self._spool is None:
-                    self._spool_path = _partial(path)
-                    self._spool = open(self._spool_path, "wb")
+                    self._files[path] = open(_partial(path), "w", encoding="utf-8", newline="\n")
+                else:
+                    self._files[path] = open(_partial(path), "wb")
         except OSError as e:
             self.abort()
             raise S2MError(f"cannot create output file ({e}); check that the folder is writable") from None
+
+    def _fail(self, path: Path, e: BaseException) -> None:
+        reason = getattr(e, "strerror", None) or str(e)
+        self.failed[path] = reason
+        f = self._files.pop(path, None)
+        if f is not None:
+            with contextlib.suppress(OSError):
+                f.close()
+        self._report(f"output {path} failed ({reason}); its poses so far stay in {_partial(path)}, "
+                     "the other outputs go on")
 
     def append(self, motion: Motion, *, flags: np.ndarray, t: np.ndarray, insole: np.ndarray) -> None:
         """Add poses (a Motion of n frames, with their flags [n], times [n] and insole frames [n, 50])."""
         n = len(motion)
         if n == 0:
             return
-        if self._jsonl:
-            lines = jsonl_lines(motion.global_joints, motion.root, flags, t, self.frames)
-            for f in self._jsonl.values():
-                f.writelines(lines)
-        if self._spool is not None:
-            rec = np.zeros(n, SPOOL_DTYPE)
-            rec["joints"], rec["root"] = motion.global_joints, motion.root
-            rec["relative"], rec["normalized"] = motion.relative_joints, motion.poses_normalized
-            rec["insole"], rec["flags"], rec["t"] = insole, flags, t
-            self._spool.write(rec.tobytes())
+        lines: Optional[List[str]] = None
+        raw: Optional[bytes] = None
+        for path, f in list(self._files.items()):
+            try:
+                if output_kind(path) == "jsonl":
+                    if lines is None:
+                        lines = jsonl_lines(motion.global_joints, motion.root, flags, t, self.frames)
+                    f.writelines(lines)
+                else:
+                    if raw is None:
+                        rec = np.zeros(n, SPOOL_DTYPE)
+                        rec["joints"], rec["root"] = motion.global_joints, motion.root
+                        rec["relative"], rec["normalized"] = motion.relative_joints, motion.poses_normalized
+                        rec["insole"], rec["flags"], rec["t"] = insole, flags, t
+                        raw = rec.tobytes()
+                    f.write(raw)
+            except OSError as e:
+                self._fail(path, e)
         self.frames += n
 
     def flush(self) -> None:
         """Push what was appended to the OS (called about once a second: a crash loses little)."""
-        for f in list(self._jsonl.values()) + ([self._spool] if self._spool is not None else []):
-            f.flush()
+        for path, f in list(self._files.items()):
+            try:
+                f.flush()
+            except OSError as e:
+                self._fail(path, e)
 
     def close(self) -> List[Path]:
-        """Finalise every output; returns the files written (none when no pose was appended)."""
+        """Finalise every output that has not failed; returns the files written (none when no pose
+        was appended)."""
         if self._closed:
             return []
         self._closed = True
         written: List[Path] = []
-        for path, f in self._jsonl.items():
-            f.flush()
-            os.fsync(f.fileno())
-            f.close()
-            if self.frames:
-                os.replace(_partial(path), path)
-                written.append(path)
-            else:
-                os.unlink(_partial(path))
-        self._jsonl = {}
-        if self._spool is not None:
-            self._spool.close()
-            self._spool = None
-            written += self._convert_spool()
+        for path, f in list(self._files.items()):
+            try:
+                f.flush()
+                os.fsync(f.fileno())
+                f.close()
+                del self._files[path]
+                if not self.frames:
+                    os.unlink(_partial(path))
+                elif output_kind(path) == "jsonl":
+                    os.replace(_partial(path), path)
+                    written.append(path)
+                else:
+                    self._convert_spool(path)
+                    written.append(path)
+            except (OSError, S2MError, ValueError) as e:
+                self._fail(path, e)
         return sorted(written, key=self.paths.index)
 
     def abort(self) -> None:
         """Close the files without finalising: what was written stays in the `.partial` files."""
         self._closed = True
-        for f in list(self._jsonl.values()) + ([self._spool] if self._spool is not None else []):
+        for f in self._files.values():
             with contextlib.suppress(OSError):
                 f.close()
-        self._jsonl, self._spool = {}, None
+        self._files = {}
 
-    def _convert_spool(self) -> List[Path]:
-        assert self._spool_path is not None
-        rec = read_spool(self._spool_path)
-        written: List[Path] = []
-        if len(rec):
-            motion = Motion(rec["joints"], rec["root"], rec["relative"], rec["normalized"], fps=self.fps)
-            for path in self.paths:
-                kind = output_kind(path)
-                if kind == "npz":
-                    write_npz(path, motion, config=self.config, insole=rec["insole"], flags=rec["flags"],
-                              t=rec["t"])
-                elif kind == "bvh":
-                    write_bvh(path, motion.global_joints, fps=self.fps, skeleton=self.skeleton)
-                else:
-                    continue
-                written.append(path)
-        os.unlink(self._spool_path)
-        return written
+    def _convert_spool(self, path: Path) -> None:
+        spool = _partial(path)
+        rec = read_spool(spool)
+        motion = Motion(rec["joints"], rec["root"], rec["relative"], rec["normalized"], fps=self.fps)
+        if output_kind(path) == "npz":
+            write_npz(path, motion, config=self.config, insole=rec["insole"], flags=rec["flags"], t=rec["t"])
+        else:
+            write_bvh(path, motion.global_joints, fps=self.fps, skeleton=self.skeleton)
+        os.unlink(spool)
 
 
 def _partial(path: Path) -> Path:

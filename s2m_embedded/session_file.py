@@ -34,12 +34,14 @@ from __future__ import annotations
 import heapq
 import math
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, TextIO, Tuple, Union
+from typing import Callable, Dict, List, Optional, TextIO, Tuple, Union
 
 import numpy as np
 
+from firmware_bridge.errors import BridgeError
 from firmware_bridge.features import FEATURES_PER_SIDE, SIDES, side_offset
 from firmware_bridge.imu_frame import DEFAULT_GAIN
 from firmware_bridge.opengo import Recording, read_opengo
@@ -88,7 +90,8 @@ def format_row(t_us: int, left: Optional[Tuple[int, Sample]], right: Optional[Tu
 class SessionRecorder:
     """Writes the samples of a live session to `path` (as `path.partial` until close)."""
 
-    def __init__(self, path: Union[str, Path], meta: Dict[str, str], reorder_s: float = REORDER_S) -> None:
+    def __init__(self, path: Union[str, Path], meta: Dict[str, str], reorder_s: float = REORDER_S,
+                 report: Optional[Callable[[str], None]] = None) -> None:
         self.path = Path(path)
         self.partial = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
         self.reorder_us = int(round(reorder_s * 1e6))
@@ -98,6 +101,8 @@ class SessionRecorder:
         self._times: List[int] = []  # heap of the pending rows' times
         self._newest_us: Optional[int] = None
         self._written_upto_us: Optional[int] = None
+        self.failed: Optional[str] = None  # why writing stopped (a full disk): the session goes on without it
+        self._report = report or (lambda line: print(line, file=sys.stderr, flush=True))
         try:
             self._file: Optional[TextIO] = open(self.partial, "w", encoding="utf-8", newline="\n")
         except OSError as e:
@@ -108,8 +113,29 @@ class SessionRecorder:
             self._file.write(f"# {key}: {' '.join(str(value).split())}\n")
         self._file.write("# time\t" + "\t".join(FEATURE_COLUMNS + SEQ_COLUMNS + ARRIVAL_COLUMNS) + "\n")
 
+    def _fail(self, e: OSError) -> None:
+        """Writing failed (a full disk, a removed folder): stop recording, keep the `.partial` as it is."""
+        self.failed = e.strerror or str(e)
+        self.abort()
+        self._rows.clear()
+        self._times.clear()
+        self._report(f"--record {self.partial}: {self.failed}; recording stopped (what was written stays in "
+                     "the .partial file), the session goes on")
+
+    def held(self) -> int:
+        """Samples the recording file holds: all of them once closed, else what its `.partial` reads back."""
+        if self.failed is None:
+            return self.samples
+        try:
+            return len(read_session(self.partial).samples)
+        except (S2MError, BridgeError, OSError):
+            return 0
+
     def add(self, sample: Sample) -> bool:
-        """Record one sample; False (and not recorded) if it cannot be placed in time order."""
+        """Record one sample; False (and not recorded) if it cannot be placed in time order. After
+        a write failure nothing is recorded any more (and True is returned: nothing was refused)."""
+        if self.failed is not None:
+            return True
         t = int(sample.t_us)
         if self._written_upto_us is not None and t <= self._written_upto_us:
             self.refused += 1
@@ -125,7 +151,10 @@ class SessionRecorder:
         row[column] = (self.samples, sample)
         self.samples += 1
         self._newest_us = t if self._newest_us is None else max(self._newest_us, t)
-        self._write_rows(self._newest_us - self.reorder_us)
+        try:
+            self._write_rows(self._newest_us - self.reorder_us)
+        except OSError as e:
+            self._fail(e)
         return True
 
     def _write_rows(self, upto_us: Optional[int]) -> None:
@@ -139,26 +168,37 @@ class SessionRecorder:
     def flush(self) -> None:
         """Hand the rows written so far to the OS (a crash then loses at most `reorder_s` more)."""
         if self._file is not None:
-            self._file.flush()
+            try:
+                self._file.flush()
+            except OSError as e:
+                self._fail(e)
 
     def close(self) -> Path:
-        """Write the pending rows and the end line, rename to the final name; returns it."""
+        """Write the pending rows and the end line, rename to the final name; returns it (the
+        `.partial` instead if writing failed)."""
         if self._file is None:
-            return self.path
-        self._write_rows(None)
-        self._file.write(f"{END_PREFIX} complete, {self.samples} samples\n")
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
-        self._file = None
-        os.replace(self.partial, self.path)
+            return self.partial if self.failed is not None else self.path
+        try:
+            self._write_rows(None)
+            self._file.write(f"{END_PREFIX} complete, {self.samples} samples\n")
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+            self._file = None
+            os.replace(self.partial, self.path)
+        except OSError as e:
+            self._fail(e)
+            return self.partial
         return self.path
 
     def abort(self) -> None:
         """Stop without finalising: the rows written so far stay in the `.partial` file."""
         if self._file is not None:
-            self._file.close()
-            self._file = None
+            f, self._file = self._file, None
+            try:
+                f.close()
+            except OSError:  # the buffer could not be written (a full disk): what is in the file stays
+                pass  # (io closes the descriptor even when the final flush fails)
 
 
 # ---- reading -----------------------------------------------------------------------------------

@@ -276,8 +276,8 @@ def test_streaming_outputs_are_partial_until_closed(tmp_path: Path) -> None:
                        insole=np.ones((len(m), 50), np.float32))
     outputs.flush()
     assert not any(p.exists() for p in paths)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.jsonl.partial", "s.npz.partial"]
-    assert len(read_spool(tmp_path / "s.npz.partial")) == 35
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.bvh.partial", "s.jsonl.partial", "s.npz.partial"]
+    assert len(read_spool(tmp_path / "s.npz.partial")) == 35 and len(read_spool(tmp_path / "s.bvh.partial")) == 35
     assert outputs.close() == paths
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.bvh", "s.jsonl", "s.npz"]
     npz = np.load(paths[0])
