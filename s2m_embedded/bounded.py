@@ -111,7 +111,8 @@ def json_loads(text: Union[str, bytes], where: str, error: Type[Exception] = S2M
         raise error(f"{where}: not valid JSON ({str(e)[:120]})") from None
 
 
-def _npy_header(f: BinaryIO, where: str, error: Type[Exception]) -> tuple[np.dtype, tuple, bool, int]:
+def _npy_header(f: BinaryIO, where: str, error: Type[Exception],
+                kinds: str = "biuf") -> tuple[np.dtype, tuple, bool, int]:
     magic = f.read(8)
     if len(magic) != 8 or magic[:6] != b"\x93NUMPY" or magic[6] not in (1, 2, 3):
         raise error(f"{where}: not a .npy array (bad magic)")
@@ -138,8 +139,9 @@ def _npy_header(f: BinaryIO, where: str, error: Type[Exception]) -> tuple[np.dty
         dtype = np.dtype(descr)
     except (TypeError, ValueError):
         raise error(f"{where}: .npy dtype {descr[:40]!r} unknown") from None
-    if dtype.kind not in "biuf" or dtype.fields is not None or dtype.subdtype is not None:
-        raise error(f"{where}: .npy dtype {dtype} refused (only plain numbers are read)")
+    if dtype.kind not in kinds or dtype.fields is not None or dtype.subdtype is not None or dtype.hasobject:
+        raise error(f"{where}: .npy dtype {dtype} refused (only plain numbers{' and text' * ('U' in kinds)} "
+                    "are read)")
     if len(shape) > MAX_NPY_DIMS or any(not isinstance(n, int) or isinstance(n, bool) or n < 0 for n in shape):
         raise error(f"{where}: .npy shape {str(shape)[:60]} malformed")
     return dtype, shape, fortran, 8 + size_bytes + hlen
@@ -148,7 +150,8 @@ def _npy_header(f: BinaryIO, where: str, error: Type[Exception]) -> tuple[np.dty
 def read_npz(path: PathLike, max_bytes: int, what: str = "file", error: Type[Exception] = S2MError,
              dtypes: str = "biuf") -> Dict[str, np.ndarray]:
     """Every array of an `.npz` (no pickles), each member's size checked against its header and the
-    total against `max_bytes` and MAX_INFLATION x the file's size before it is read."""
+    total against `max_bytes` and MAX_INFLATION x the file's size before it is read. `dtypes`:
+    the dtype kinds accepted (numbers by default; add "U" for text arrays)."""
     where = str(path)
     with open_regular(path, max_bytes, what, error) as f:
         file_size = os.fstat(f.fileno()).st_size
@@ -175,7 +178,7 @@ def read_npz(path: PathLike, max_bytes: int, what: str = "file", error: Type[Exc
                     if info.flag_bits & 0x1:
                         raise error(f"{where}: member {member[:60]!r} is encrypted")
                     with zf.open(info) as m:
-                        dtype, shape, fortran, hbytes = _npy_header(m, f"{where}: {member[:60]}", error)
+                        dtype, shape, fortran, hbytes = _npy_header(m, f"{where}: {member[:60]}", error, dtypes)
                         nbytes = math.prod(shape) * dtype.itemsize
                         if nbytes + hbytes != info.file_size:
                             raise error(f"{where}: member {member[:60]!r} holds {info.file_size} bytes, its "

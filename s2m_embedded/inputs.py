@@ -25,6 +25,7 @@ from firmware_bridge.frames import FrameTable, stream_frames
 from firmware_bridge.imu_frame import DEFAULT_GAIN
 from firmware_bridge.opengo import Event, read_opengo
 
+from . import bounded
 from .errors import S2MError
 from .sequence import FPS
 from .session_file import FORMAT_KEY, read_session
@@ -43,18 +44,20 @@ class ReplayInput:
     events: List[Event] = field(default_factory=list)  # an OpenGo export's marked events
 
 
+MAX_NPZ_INPUT_BYTES = 1 << 30  # 1 GiB: about 50 hours of 30 Hz insole frames with their poses
+
+
 def _is_session_file(path: Path) -> bool:
-    with open(path, "rb") as f:
+    with bounded.open_regular(path, 1 << 62, "recording") as f:
         head = f.read(4096).decode("utf-8", "replace")
     return any(line.startswith(f"# {FORMAT_KEY}:") for line in head.splitlines())
 
 
 def _load_npz(path: Path) -> ReplayInput:
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            data = {k: npz[k] for k in npz.files}
-    except (OSError, ValueError) as e:
-        raise S2MError(f"{path}: not a readable .npz ({type(e).__name__}: {e})") from None
+    data = bounded.read_npz(path, MAX_NPZ_INPUT_BYTES, ".npz recording", dtypes="biufU")
+    for key in ("insole", "joints", "t", "flags"):
+        if key in data and data[key].dtype.kind not in "biuf":
+            raise S2MError(f"{path}: '{key}' holds {data[key].dtype} values, numbers expected")
     if "insole" not in data:
         raise S2MError(f"{path}: no 'insole' array; an .npz input needs insole [F, 50] "
                        f"(has: {', '.join(sorted(data)) or 'nothing'})")
@@ -76,8 +79,10 @@ def _load_npz(path: Path) -> ReplayInput:
 
 def load_input(path: Path, gain: Optional[float] = None) -> ReplayInput:
     """Read RECORDING (module docstring) into model frames."""
-    if not path.is_file():
+    if not path.exists():
         raise S2MError(f"{path}: no such recording")
+    if not path.is_file():
+        raise S2MError(f"{path}: not a regular file (a folder, FIFO or device): give a recording file")
     if path.suffix.lower() == ".npz":
         return _load_npz(path)
     if _is_session_file(path):

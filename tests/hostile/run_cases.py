@@ -2,7 +2,7 @@
 
     python run_cases.py KIND CASES.json LIMIT_MB
 
-KIND is checkpoint, config, bundle or session. The limit is set after the imports, at the
+KIND is checkpoint, config, bundle, session or recording (any `s2m replay` input). The limit is set after the imports, at the
 process's current address-space size + LIMIT_MB, so any input that makes the parser grow by more
 raises MemoryError (reported as "memory") instead of taking the machine.
 """
@@ -36,8 +36,10 @@ def main() -> int:
     from weights_tools import convert, torch_zip
     from weights_tools.errors import WeightsError
 
+    from s2m_embedded.inputs import load_input
+
     parse = {"checkpoint": torch_zip.load, "config": lambda p: convert.read_config(Path(p)),
-             "bundle": bundle.read, "session": read_session}[kind]
+             "bundle": bundle.read, "session": read_session, "recording": lambda p: load_input(Path(p))}[kind]
     refusals = (WeightsError, S2MError, BridgeError)
     base = status_kb("VmSize")
     limit = (base + limit_mb * 1024) * 1024

@@ -55,6 +55,18 @@ def test_crafted_bundles_are_refused_within_bounds(tmp_path: Path) -> None:
     assert_all_refused(run_under_limit("bundle", cases, tmp_path))
 
 
+def test_crafted_npz_recordings_are_refused_within_bounds(tmp_path: Path) -> None:
+    """`s2m replay X.npz` reads its input with the same bounded reader: the crafted bundles (none
+    has an 'insole' array, most are hostile zips) are all refused, a FIFO without blocking."""
+    cases = [(n, p) for n, p in crafted.bundle_cases(tmp_path / "rec") if not n.startswith("symlink")]
+    renamed = []
+    for n, p in cases:
+        q = p.with_name(p.name.replace(".s2m.npz", ".npz"))
+        p.rename(q)
+        renamed.append((n, q))
+    assert_all_refused(run_under_limit("recording", renamed, tmp_path))
+
+
 def test_the_generated_valid_inputs_are_accepted(tmp_path: Path) -> None:
     """The generators write real formats: their unmodified outputs load (else every refusal above
     could be for the wrong reason)."""
