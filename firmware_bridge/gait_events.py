@@ -29,7 +29,8 @@ Per foot:
    cells still pressed); the vendor's own step events (the exports' `steps` columns) put toe-off
    at the start of that tail, a geometric toe-off (the synthetic clips) lies near its end. 7 % of
    W sits between: measured +24 ms against the vendor on the shared walks, -17 ms against the
-   synthetic truth; initial contact agrees with both within a few ms (+-3 ms, +13 ms).
+   synthetic truth; initial contact agrees with the vendor within 3 ms (median) and lies +14 ms after
+   the synthetic truth (the synthetic load ramps in softly).
 
 Timing (`gait_timing`), per foot k: stride = IC_k -> IC_{k+1} (only strides up to
 `max_stride_s`: longer ones contain a pause), stance = IC_k -> TO inside the stride, swing =
