@@ -253,8 +253,13 @@ def test_cli_json_on_a_real_recording(real_reports):
     report = real_reports["fast"][1]
     assert doc["walking_distance_m"] == pytest.approx(report.walking_distance_m, abs=1e-3)
     assert doc["cadence_strides_per_min"] == pytest.approx(report.timing["cadence_strides_per_min"], abs=0.01)
-    table = cli(str(path))
-    assert table.returncode == 0 and "walking distance" in table.stdout and "cadence" in table.stdout
+
+
+def test_cli_table(capsys):
+    assert main(["gait", str(shared_path("recordings", "opengo_walk_normal.txt"))]) == 0
+    out = capsys.readouterr().out
+    assert "walking distance" in out and "cadence" in out and "strides/min" in out
+    assert len([line for line in out.splitlines() if line.lstrip().startswith(("L ", "R "))]) == 16
 
 
 def test_cli_on_a_generated_session_file(tmp_path, clip, clip_report):
@@ -280,12 +285,12 @@ def test_cli_on_a_generated_session_file(tmp_path, clip, clip_report):
     np.testing.assert_allclose(np.sort(ic), ours, atol=0.011)  # a lost sample moves an event by < 1 sample
 
 
-def test_cli_plot(tmp_path):
+def test_cli_plot(tmp_path, capsys):
     pytest.importorskip("matplotlib", reason="matplotlib is not installed: pip install -e .[plot]")
     path = shared_path("recordings", "opengo_walk_normal.txt")
     png = tmp_path / "gait.png"
-    done = cli(str(path), "--plot", str(png))
-    assert done.returncode == 0, done.stderr
+    assert main(["gait", str(path), "--json", "--plot", str(png)]) == 0
+    assert json.loads(capsys.readouterr().out)["walking_distance_m"] > 5
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not (tmp_path / "gait.png.partial").exists()
 
