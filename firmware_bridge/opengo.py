@@ -50,6 +50,7 @@ _SIDE_WORDS = {"L": "left", "R": "right"}
 BLOCK_BYTES = 4 << 20  # text parsed at a time
 MAX_LINE_BYTES = 1 << 20  # no export line comes near this; a longer one is not an export
 MAX_HEADER_LINES = 10_000
+MAX_EVENTS = 10_000  # marked events kept (a user marks a few; an export marking every row is cut here)
 
 # Per side, in feature order: (name without side and unit, accepted units after normalising).
 _PRESSURE_UNITS = ("n/cm²", "n/cm2", "n/cm^2")
@@ -130,6 +131,7 @@ class Recording:
         self.rate_hz = float(rate_hz)  # device rate, from the time column
         self.source = source  # the file it came from
         self.events: List[Event] = list(events or [])
+        self.events_omitted = 0  # marked events past MAX_EVENTS, counted only
         self._backing = backing
         self._t_s = t_s  # [N] float64, seconds, as exported
         self._raw = raw  # [N, 50] float32, frame layout, acceleration in the IMU frame
@@ -624,6 +626,7 @@ class _Scan:
     steps_us: Dict[int, int] = field(default_factory=dict)  # time step (µs) -> count
     first_real: List[Optional[np.ndarray]] = field(default_factory=lambda: [None, None])
     events: List[Event] = field(default_factory=list)
+    events_omitted: int = 0
 
     def add(self, path: Path, chunk: _Chunk) -> None:
         t = chunk.table[:, 0]
@@ -660,7 +663,9 @@ class _Scan:
         self.both += int(both.sum())
         self.rows += len(t)
         self.t_previous = float(t[-1])
-        self.events += chunk.events
+        room = MAX_EVENTS - len(self.events)
+        self.events += chunk.events[:max(room, 0)]
+        self.events_omitted += max(0, len(chunk.events) - max(room, 0))
 
     def rate(self, path: Path) -> float:
         """Device rate: 1 / the median time step."""
@@ -713,8 +718,10 @@ def read_opengo(path: Union[str, Path], fill: str = "duplicate", trim: bool = Tr
         raise BridgeError(f"{path}: fewer than two usable rows (fill={fill!r}, trim={trim}): nothing to read")
     backing = _Backing(path, layout, end_offset, int(first), int(last), int(count), fill,  # type: ignore[arg-type]
                        t_first, t_last, scan.first_real, stamp)
-    return Recording(meta=meta, rate_hz=rate, source=str(path), events=scan.events, backing=backing,
-                     extra=None)
+    recording = Recording(meta=meta, rate_hz=rate, source=str(path), events=scan.events, backing=backing,
+                          extra=None)
+    recording.events_omitted = scan.events_omitted
+    return recording
 
 
 def read_header(path: Union[str, Path]) -> Tuple[Dict[str, str], List[str]]:

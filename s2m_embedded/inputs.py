@@ -95,4 +95,8 @@ def load_input(path: Path, gain: Optional[float] = None) -> ReplayInput:
     g = DEFAULT_GAIN if gain is None else gain
     recording = read_opengo(path)
     # streamed: the file's rows pass through once, only the 30 Hz frames are kept
-    return ReplayInput(stream_frames(recording.samples(), g), "opengo", gain=g, events=recording.events)
+    result = ReplayInput(stream_frames(recording.samples(), g), "opengo", gain=g, events=recording.events)
+    if recording.events_omitted:
+        result.notes.append(f"{recording.events_omitted} marked events past the first {len(recording.events)} "
+                            "were left out of the outputs")
+    return result

@@ -18,7 +18,7 @@ from opengo_files import split_export, tile_export, write_export
 
 from firmware_bridge import BridgeError, read_opengo
 from firmware_bridge.frames import stream_frames
-from firmware_bridge.opengo import BLOCK_BYTES
+from firmware_bridge.opengo import BLOCK_BYTES, MAX_EVENTS
 
 FAST = "opengo_walk_fast.txt"
 NORMAL = "opengo_walk_normal.txt"
@@ -228,3 +228,16 @@ def test_rows_that_leave_out_trailing_empty_cells(recordings_dir: Path, tmp_path
     assert np.array_equal(rec.raw, plain.raw) and np.array_equal(rec.valid, plain.valid)
     assert [e.value for e in rec.events] == [float(i) for i in range(7, len(rows), 100)]
     assert np.array_equal(rec.extra["right steps[]"], plain.extra["right steps[]"], equal_nan=True)
+
+
+def test_events_are_bounded(recordings_dir: Path, tmp_path: Path) -> None:
+    """An export marking an event on every row keeps the first MAX_EVENTS and counts the rest."""
+    tiled = tmp_path / "tiled.txt"
+    tile_export(recordings_dir / FAST, tiled, 4 << 20)  # about 12 700 rows
+    meta, names, rows = split_export(tiled)
+    marked = [[r[0], "Event", str(i)] + r[1:] for i, r in enumerate(rows)]
+    path = write_export(tmp_path / "marked.txt", meta, [names[0], "Left Events label[]", "Left Events[]"] + names[1:],
+                        marked)
+    rec = read_opengo(path)
+    assert len(rec.events) == MAX_EVENTS and rec.events_omitted == len(rows) - MAX_EVENTS
+    assert rec.events[-1].value == MAX_EVENTS - 1
