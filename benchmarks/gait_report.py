@@ -30,6 +30,7 @@ from typing import Dict, List
 import numpy as np
 
 from firmware_bridge.features import SIDES
+from firmware_bridge.foot_ins import foot_ins
 from firmware_bridge.gait_report import GaitReport, InsoleSeries, analyse, series_from_recording
 from firmware_bridge.gait_truth import compare
 from firmware_bridge.imu_frame import to_world_frame
@@ -106,7 +107,8 @@ def real(shared: Path) -> None:
             print(f" {path} not found: skipped (set --shared)")
             return
         rec = read_opengo(path, fill="keep", trim=False)
-        report = analyse(series_from_recording(rec))
+        series = series_from_recording(rec)
+        report = analyse(series)
         reports[name] = report
         t = report.timing
         full = [s for s in report.steps if s.stride_length_m is not None and s.stride_time_s is not None]
@@ -141,6 +143,15 @@ def real(shared: Path) -> None:
         end = {s: report.tracks[s].position[-1] for s in SIDES}
         print("   end of the path (x sideways, z forward): " + ", ".join(
             f"{s} ({end[s][0]:+.2f}, {end[s][2]:.2f}) m" for s in SIDES))
+        spread = []
+        for rate in (20.0, 40.0, 80.0):
+            for acc in (0.05, 0.1, 0.2):
+                spread.append(np.mean([foot_ins(
+                    side, report.tracks[side].t_s, series[side].features[:, 16:19], series[side].features[:, 19:22],
+                    report.events.feet[side].start_s, report.events.feet[side].end_s, still_acc_g=acc,
+                    still_rate_dps=rate).stride_length_m.sum() for side in SIDES]))
+        print(f"   the zero-velocity detector's settings (still rate 20-80 deg/s, |acc| 0.05-0.2 g from 1 g) move "
+              f"the distance between {min(spread):.2f} and {max(spread):.2f} m")
     n, f = reports["normal"], reports["fast"]
     print(f" consistency: one walkway, walked at two speeds: distance fast / normal = "
           f"{f.walking_distance_m / n.walking_distance_m:.3f}; speed fast / normal = "
