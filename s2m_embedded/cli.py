@@ -57,7 +57,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if not debug:
         # Outputs are checked for finiteness where they are made (a non-finite window stops the
         # session with one line), so numpy's overflow warnings on the way would only be noise.
-        warnings.filterwarnings("ignore", category=RuntimeWarning)
+        warnings.filterwarnings("ignore", r"(overflow|invalid value|divide by zero|underflow) encountered",
+                                RuntimeWarning)
     if args.command is None:
         parser.print_help()
         return 2

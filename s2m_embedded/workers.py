@@ -58,9 +58,17 @@ class _Aborted(Exception):
 SPIN_S = 0.02
 
 
-def _read(fd: int, n: int, spin_s: float = SPIN_S) -> bytes:
-    """Up to n bytes from a non-blocking pipe: polled for spin_s, then a blocking wait. b"" at EOF."""
+# How long the parent waits for a child's next token before it calls the child stuck (stopped by
+# SIGSTOP, or hung), kills it and redoes the call itself: a child's share takes no longer than the
+# parent's own, which it has finished by then.
+STALL_S = 2.0
+
+
+def _read(fd: int, n: int, spin_s: float = SPIN_S, timeout: Optional[float] = None) -> Optional[bytes]:
+    """Up to n bytes from a non-blocking pipe: polled for spin_s, then a blocking wait. b"" at EOF;
+    None if `timeout` seconds passed without a byte."""
     deadline = None
+    give_up = None if timeout is None else time.perf_counter() + timeout
     while True:
         try:
             return os.read(fd, n)  # releases the GIL: the parent's other threads run meanwhile
@@ -70,7 +78,11 @@ def _read(fd: int, n: int, spin_s: float = SPIN_S) -> bytes:
         if deadline is None:
             deadline = now + spin_s
         elif now > deadline:
-            select.select([fd], [], [])
+            if give_up is None:
+                select.select([fd], [], [])
+            elif now >= give_up or not select.select([fd], [], [], give_up - now)[0]:
+                if time.perf_counter() >= give_up:
+                    return None
 
 
 def _read_exact(fd: int, n: int) -> bytes:
@@ -231,7 +243,15 @@ class WorkerProcesses:
 
     def _token(self, i: int) -> bytes:
         child = self.children[i]
-        token = _read(child.up, 1)
+        token = _read(child.up, 1, timeout=STALL_S)
+        if token is None:  # stopped (SIGSTOP) or hung: closing its pipe would not end it
+            for c in self.children:
+                try:
+                    os.kill(c.pid, signal.SIGKILL)
+                except OSError:
+                    pass
+            self._break(f"worker process {child.pid} did not answer for {STALL_S:g} s (stopped or stuck); "
+                        "it was killed")
         if not token:
             self._break(f"worker process {child.pid} ended unexpectedly")
         if token == b"E":

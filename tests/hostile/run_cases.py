@@ -2,9 +2,10 @@
 
     python run_cases.py KIND CASES.json LIMIT_MB
 
-KIND is checkpoint, config, bundle, session or recording (any `s2m replay` input). The limit is set after the imports, at the
-process's current address-space size + LIMIT_MB, so any input that makes the parser grow by more
-raises MemoryError (reported as "memory") instead of taking the machine.
+KIND is checkpoint, config, bundle, session or recording (any `s2m replay` input). The limit
+is set after the imports, at the process's current address-space size + LIMIT_MB, so any input
+that makes the parser grow by more raises MemoryError (reported as "memory") instead of taking
+the machine.
 """
 from __future__ import annotations
 
@@ -32,11 +33,10 @@ def main() -> int:
     from firmware_bridge.errors import BridgeError
     from s2m_embedded import bundle
     from s2m_embedded.errors import S2MError
+    from s2m_embedded.inputs import load_input
     from s2m_embedded.session_file import read_session
     from weights_tools import convert, torch_zip
     from weights_tools.errors import WeightsError
-
-    from s2m_embedded.inputs import load_input
 
     parse = {"checkpoint": torch_zip.load, "config": lambda p: convert.read_config(Path(p)),
              "bundle": bundle.read, "session": read_session, "recording": lambda p: load_input(Path(p))}[kind]
