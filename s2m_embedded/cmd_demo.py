@@ -1,12 +1,14 @@
 """`s2m demo`: reconstruct a held-out synthetic walk with the bundled demo model.
 
-    s2m demo [-o DIR] [--steps N] [--seconds S] [--seed S]
+    s2m demo [-o DIR] [--steps N] [--seconds S] [--seed S] [--contact on|off]
 
 Needs nothing but this package: the walk and its insole readings are synthesised
 (firmware_bridge.synthetic, seeds the demo model never trained on), reconstructed from the insole
 readings alone, and compared with the synthetic ground truth. Writes DIR/demo.bvh (the
 reconstruction), DIR/truth.bvh (the ground truth) and DIR/demo.npz (poses, insole input,
-ground-truth `joints`, metrics); prints the paper's metrics.
+ground-truth `joints`, metrics); prints the paper's metrics. The contact stage (contact.py) plants
+the feet the insoles say are down unless `--contact off`; the raw output's metrics and both skate /
+contact agreement figures are printed next to the stage's.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import argparse
 import sys
 from typing import TextIO
 
+from .contact import add_contact_argument, format_consistency
 from .demo import DEFAULT_SECONDS, DEFAULT_SEED, DEFAULT_STEPS, DemoResult, run_demo, segment_summary
 from .kernels import check_threads
 from .metrics import format_metrics
@@ -31,6 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"held-out seed: the walker, the walk and the sampler noise (default {DEFAULT_SEED})")
     parser.add_argument("--model", metavar="BUNDLE", help="another .s2m.npz bundle (default: the bundled demo model)")
     parser.add_argument("--threads", type=int, default=None, help="compute threads (default: all cores)")
+    add_contact_argument(parser)
 
 
 def report(result: DemoResult, out: TextIO) -> None:
@@ -43,6 +47,11 @@ def report(result: DemoResult, out: TextIO) -> None:
           f"({duration / max(result.seconds_reconstructing, 1e-9):.1f}x real time): {info['windows']} windows, "
           f"{info['steps']} {info['sampler']} steps", file=out)
     print(f"metrics vs ground truth: {format_metrics(result.metrics)}", file=out)
+    if result.raw_metrics is not None:
+        c = result.consistency
+        print(f"  without the contact stage: {format_metrics(result.raw_metrics)}", file=out)
+        print(f"contact stage ({1000 * result.seconds_contact:.0f} ms): {format_consistency(c['stage'], c['raw'])}; "
+              f"ground truth {c['truth']['skate']:.2f} cm/s, {c['truth']['agreement']:.1f} %", file=out)
     print(f"mean-pose baseline:      MPJPE {result.baseline['MPJPE']:.2f} cm · "
           f"MPJPE_legs {result.baseline['MPJPE_legs']:.2f} cm", file=out)
     share = 100.0 * result.root_error_m / max(result.travelled_m, 1e-9)
@@ -55,6 +64,6 @@ def run(args: argparse.Namespace) -> int:
     if args.threads is not None:
         check_threads(args.threads)
     result = run_demo(args.out, steps=args.steps, seconds=args.seconds, seed=args.seed, model_path=args.model,
-                      threads=args.threads)
+                      threads=args.threads, contact=args.contact == "on")
     report(result, sys.stdout)
     return 0

@@ -35,6 +35,7 @@ joints 1-8 change; `poses_normalized` stays the network's output.
 """
 from __future__ import annotations
 
+import argparse
 import math
 from dataclasses import dataclass, field
 from typing import List, Optional, Tuple
@@ -687,3 +688,22 @@ def bone_length_error(before: np.ndarray, after: np.ndarray) -> float:
     lb = np.linalg.norm(rb[:, idx] - rb[:, par], axis=-1)
     la = np.linalg.norm(ra[:, idx] - ra[:, par], axis=-1)
     return float(np.abs(la - lb).max()) if len(lb) else 0.0
+
+
+def consistency(joints: np.ndarray, insole: np.ndarray, fps: float = 30.0) -> dict:
+    """{"skate": cm/s, "agreement": %} of poses [F, 22, 3] against their insole frames [F, 50]."""
+    return {"skate": skate(joints, insole, fps), "agreement": contact_agreement(joints, insole, fps)}
+
+
+def format_consistency(stage: dict, raw: Optional[dict] = None) -> str:
+    """'skate in stance 0.01 cm/s (raw 43.36) · contact agreement 77.0 % (raw 23.1)'."""
+    sk = f"skate in stance {stage['skate']:.2f} cm/s" + (f" (raw {raw['skate']:.2f})" if raw else "")
+    ag = f"contact agreement {stage['agreement']:.1f} %" + (f" (raw {raw['agreement']:.1f})" if raw else "")
+    return f"{sk} · {ag}"
+
+
+def add_contact_argument(parser: argparse.ArgumentParser) -> None:
+    """`--contact on|off`, shared by replay, run and demo."""
+    parser.add_argument("--contact", choices=("on", "off"), default="on",
+                        help="contact stage: plant the feet the insoles say are down (default on; "
+                             "off: the network's raw output)")

@@ -23,6 +23,7 @@ from firmware_bridge import synthetic
 
 from .atomic import atomic_file
 from .bvh import write_bvh
+from .contact import apply_contact, consistency
 from .errors import S2MError
 from .metrics import compute_metrics, mpjpe, mpjpe_legs
 from .model import Model, load_model
@@ -110,12 +111,18 @@ class DemoResult:
     root_error_m: float  # at the last frame
     seconds_reconstructing: float
     files: List[Path] = field(default_factory=list)
+    # with the contact stage: the network's raw output's metrics, the stage's time, and the skate /
+    # contact agreement of "raw", "stage" and the ground truth ("truth")
+    raw_metrics: Optional[Dict[str, float]] = None
+    seconds_contact: float = 0.0
+    consistency: Dict[str, Dict[str, float]] = field(default_factory=dict)
 
 
 def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: Optional[int] = None, seed: int = 0,
-             sampler: Optional[str] = None) -> DemoResult:
+             sampler: Optional[str] = None, contact: bool = False) -> DemoResult:
     """Reconstruct `clip` from its insole readings and score it against its ground truth (steps and
-    sampler: the bundle's recommended ones unless given)."""
+    sampler: the bundle's recommended ones unless given). With `contact` the contact stage plants
+    the feet (contact.apply_contact) and the raw output is scored too."""
     steps = model.default_steps if steps is None else steps
     sampler = model.default_sampler if sampler is None else sampler
     if not 1 <= steps <= model.diffusion_steps:  # the sequence loop reads 0 / None as the full chain
@@ -126,11 +133,22 @@ def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: Optional[int
     took = time.perf_counter() - started
     truth = clip.joints
     base = mean_pose_baseline(model, truth)
+    raw_metrics, staged_s, checks = None, 0.0, {}
+    if contact:
+        raw = motion
+        started = time.perf_counter()
+        motion = apply_contact(raw, clip.insole)
+        staged_s = time.perf_counter() - started
+        motion.info = {**raw.info, "contact": "on"}
+        raw_metrics = compute_metrics(raw.global_joints, truth, clip.fps)
+        checks = {"raw": consistency(raw.global_joints, clip.insole), "stage": consistency(motion.global_joints,
+                                                                                        clip.insole),
+                  "truth": consistency(truth, clip.insole)}
     return DemoResult(
         clip=clip, motion=motion, metrics=compute_metrics(motion.global_joints, truth, clip.fps),
         baseline={"MPJPE": mpjpe(base, truth), "MPJPE_legs": mpjpe_legs(base, truth)},
         travelled_m=path_length(truth), root_error_m=final_root_error(motion.global_joints, truth),
-        seconds_reconstructing=took,
+        seconds_reconstructing=took, raw_metrics=raw_metrics, seconds_contact=staged_s, consistency=checks,
     )
 
 
@@ -178,11 +196,11 @@ def segment_summary(clip: synthetic.SyntheticClip) -> str:
 
 def run_demo(out_dir: PathLike = "s2m-demo", *, steps: Optional[int] = None, seconds: float = DEFAULT_SECONDS,
              seed: int = DEFAULT_SEED, model_path: Optional[PathLike] = None,
-             threads: Optional[int] = None) -> DemoResult:
-    """The whole demo: held-out walk -> reconstruction -> files in out_dir -> metrics."""
+             threads: Optional[int] = None, contact: bool = True) -> DemoResult:
+    """The whole demo: held-out walk -> reconstruction (-> contact stage) -> files in out_dir -> metrics."""
     check_out_dir(out_dir)  # before the work, not after it
     model = load_model(model_path, threads=threads) if model_path else load_default_model(threads)
     clip = held_out_clip(seconds, seed, demo_segments(seconds), window=model.window)
-    result = evaluate(model, clip, steps=steps, seed=seed)
+    result = evaluate(model, clip, steps=steps, seed=seed, contact=contact)
     write_files(result, out_dir, model)
     return result

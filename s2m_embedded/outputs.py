@@ -19,7 +19,14 @@ is killed leaves `*.partial` files, never a truncated `OUT`.
 
 Pose flags (`flags`, also the ring records' flags): bit 0 an insole frame was interpolated across
 lost samples, bit 1 an insole was silent and its last features were held (firmware_bridge.frames),
-bit 2 the first pose after `s2m run` changed the number of sampler steps (a seam).
+bit 2 the first pose after `s2m run` changed the number of sampler steps (a seam). With the contact
+stage (contact.py, on by default in replay, run and demo): bits 3-6 the insoles' contact state, left
+heel, left toe, right heel, right toe loaded; bits 7 and 8 the left and right foot locked by the stage
+(lock weight at least one half).
+
+Contact state, when the stage ran: the `.npz` has `contact` [F, 4] uint8 (L heel, L toe, R heel, R toe
+loaded, 0/1) and `foot_lock` [F, 2] float32 (the stage's lock weight, L and R, 0..1); each `.jsonl`
+line has "contact": [lh, lt, rh, rt] and "lock": [l, r].
 """
 from __future__ import annotations
 
@@ -43,6 +50,8 @@ KINDS = ("bvh", "npz", "jsonl")
 JSON_DECIMALS = 6  # 1 µm: below float32's resolution at a few metres
 
 FLAG_STEPS_CHANGED = 4  # bits 0 and 1 are the input's (firmware_bridge.resample)
+FLAG_CONTACT_SHIFT = 3  # bits 3..6: L heel, L toe, R heel, R toe loaded
+FLAG_LOCK_SHIFT = 7  # bits 7, 8: L, R foot locked
 
 SkeletonArg = Union[Skeleton, str, "os.PathLike[str]", None]
 
@@ -51,7 +60,23 @@ SkeletonArg = Union[Skeleton, str, "os.PathLike[str]", None]
 SPOOL_DTYPE = np.dtype([
     ("joints", "<f4", (22, 3)), ("root", "<f4", (3,)), ("relative", "<f4", (21, 3)),
     ("normalized", "<f4", (66,)), ("insole", "<f4", (50,)), ("flags", "<u4"), ("t", "<f8"),
+    ("contact", "u1", (4,)), ("lock", "<f4", (2,)), ("staged", "u1"),
 ])
+
+
+def contact_flags(motion: Motion) -> np.ndarray:
+    """[F] uint32 flag bits of the contact stage's state (0 when it did not run)."""
+    n = len(motion)
+    if motion.contact is None or motion.lock is None:
+        return np.zeros(n, np.uint32)
+    c = np.asarray(motion.contact, np.uint32).reshape(n, 4)
+    locked = (np.asarray(motion.lock).reshape(n, 2) >= 0.5).astype(np.uint32)
+    bits = np.zeros(n, np.uint32)
+    for i in range(4):
+        bits |= c[:, i] << np.uint32(FLAG_CONTACT_SHIFT + i)
+    for i in range(2):
+        bits |= locked[:, i] << np.uint32(FLAG_LOCK_SHIFT + i)
+    return bits
 
 
 def output_kind(path: Union[str, Path]) -> str:
@@ -104,7 +129,7 @@ def npz_arrays(motion: Motion, *, config: Dict[str, Any], insole: Optional[np.nd
         "root": np.asarray(motion.root, F32),
         "relative_joints": np.asarray(motion.relative_joints, F32),
         "poses_normalized": np.asarray(motion.poses_normalized, F32),
-        "flags": _flags_or_zero(flags, n),
+        "flags": _flags_or_zero(flags, n) | contact_flags(motion),
         "t": _frame_times(n, motion.fps, motion.start) if t is None else np.asarray(t, np.float64),
         "fps": np.asarray(motion.fps, np.float64),
         "joint_names": np.asarray(JOINT_NAMES),
@@ -112,6 +137,9 @@ def npz_arrays(motion: Motion, *, config: Dict[str, Any], insole: Optional[np.nd
     }
     if insole is not None:
         arrays["insole"] = np.asarray(insole, F32)
+    if motion.contact is not None and motion.lock is not None:
+        arrays["contact"] = np.asarray(motion.contact, np.uint8)
+        arrays["foot_lock"] = np.asarray(motion.lock, F32)
     if metrics is not None:
         arrays["metrics"] = np.asarray(json.dumps(metrics, sort_keys=True))
     if events is not None:
@@ -130,11 +158,12 @@ def write_npz(path: Union[str, Path], motion: Motion, *, config: Dict[str, Any],
 
 
 def jsonl_lines(joints: np.ndarray, root: np.ndarray, flags: np.ndarray, t: np.ndarray,
-                first_frame: int = 0, events: Optional[Sequence[Dict[str, Any]]] = None) -> List[str]:
+                first_frame: int = 0, events: Optional[Sequence[Dict[str, Any]]] = None,
+                contact: Optional[np.ndarray] = None, lock: Optional[np.ndarray] = None) -> List[str]:
     """One JSON line (with its newline) per pose.  joints [n, 22, 3], root [n, 3], flags [n], t [n].
 
     `events` (dicts with a "frame" key, as `event_records` gives) add an "events" list to the line
-    of their frame."""
+    of their frame; the contact stage's contact [n, 4] and lock [n, 2] add "contact" and "lock"."""
     # float32 -> float64 before rounding, so 0.123456 prints as such and not as 0.12345600128173828
     j = np.round(np.asarray(joints, np.float64), JSON_DECIMALS).tolist()
     r = np.round(np.asarray(root, np.float64), JSON_DECIMALS).tolist()
@@ -142,10 +171,15 @@ def jsonl_lines(joints: np.ndarray, root: np.ndarray, flags: np.ndarray, t: np.n
     for e in events or ():
         if e.get("frame") is not None:
             at.setdefault(int(e["frame"]), []).append({k: v for k, v in e.items() if k != "frame"})
+    staged = contact is not None and lock is not None
+    cs = np.asarray(contact).tolist() if staged else None
+    ls = np.round(np.asarray(lock, np.float64), 3).tolist() if staged else None
     lines = []
     for i, (ji, ri, fi, ti) in enumerate(zip(j, r, np.asarray(flags).tolist(), np.asarray(t).tolist())):
         record: Dict[str, Any] = {"frame": first_frame + i, "t": round(float(ti), 6), "flags": int(fi), "root": ri,
                                   "joints": ji}
+        if cs is not None and ls is not None:
+            record["contact"], record["lock"] = cs[i], ls[i]
         if first_frame + i in at:
             record["events"] = at[first_frame + i]
         lines.append(json.dumps(record, separators=(",", ":"), allow_nan=False) + "\n")  # never a bare NaN
@@ -174,7 +208,8 @@ def write_jsonl(path: Union[str, Path], motion: Motion, *, flags: Optional[np.nd
     """Write poses as JSON lines atomically."""
     n = len(motion)
     times = _frame_times(n, motion.fps, motion.start) if t is None else t
-    lines = jsonl_lines(motion.global_joints, motion.root, _flags_or_zero(flags, n), times, motion.start, events)
+    lines = jsonl_lines(motion.global_joints, motion.root, _flags_or_zero(flags, n) | contact_flags(motion), times,
+                        motion.start, events, motion.contact, motion.lock)
     with atomic_file(Path(path), "w") as f:
         f.writelines(lines)
 
@@ -261,13 +296,15 @@ class StreamingOutputs:
         n = len(motion)
         if n == 0:
             return
+        flags = np.asarray(flags, np.uint32) | contact_flags(motion)
         lines: Optional[List[str]] = None
         raw: Optional[bytes] = None
         for path, f in list(self._files.items()):
             try:
                 if output_kind(path) == "jsonl":
                     if lines is None:
-                        lines = jsonl_lines(motion.global_joints, motion.root, flags, t, self.frames)
+                        lines = jsonl_lines(motion.global_joints, motion.root, flags, t, self.frames, None,
+                                            motion.contact, motion.lock)
                     f.writelines(lines)
                 else:
                     if raw is None:
@@ -275,6 +312,8 @@ class StreamingOutputs:
                         rec["joints"], rec["root"] = motion.global_joints, motion.root
                         rec["relative"], rec["normalized"] = motion.relative_joints, motion.poses_normalized
                         rec["insole"], rec["flags"], rec["t"] = insole, flags, t
+                        if motion.contact is not None and motion.lock is not None:
+                            rec["contact"], rec["lock"], rec["staged"] = motion.contact, motion.lock, 1
                         raw = rec.tobytes()
                     f.write(raw)
             except OSError as e:
@@ -325,7 +364,9 @@ class StreamingOutputs:
     def _convert_spool(self, path: Path) -> None:
         spool = _partial(path)
         rec = read_spool(spool)
-        motion = Motion(rec["joints"], rec["root"], rec["relative"], rec["normalized"], fps=self.fps)
+        staged = len(rec) > 0 and bool(rec["staged"].all())
+        motion = Motion(rec["joints"], rec["root"], rec["relative"], rec["normalized"], fps=self.fps,
+                        contact=rec["contact"] if staged else None, lock=rec["lock"] if staged else None)
         if output_kind(path) == "npz":
             write_npz(path, motion, config=self.config, insole=rec["insole"], flags=rec["flags"], t=rec["t"])
         else:

@@ -246,8 +246,11 @@ def _check_insole(insole_raw: np.ndarray, where: str = "insole") -> np.ndarray:
 
 def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = None, sampler: str = "ddpm",
                 w: float = 1.0, seed: int = 0, noise: Optional[NoiseSource] = None,
-                vertical_th: bool = False, batch: Optional[int] = None) -> Motion:
+                vertical_th: bool = False, batch: Optional[int] = None, contact: bool = False) -> Motion:
     """Reconstruct a whole recorded sequence: insole_raw [F, 50] dataset units -> exactly F poses.
+
+    The network's own output unless `contact` is set: then the contact stage (contact.py) plants the
+    feet the insoles say are down, with reference forces from the whole clip.
 
     Windows run in chunks of `batch` denoised together, one batched network call per step
     (default `model.call_windows`: three windows per core with worker processes, whose matrix
@@ -320,6 +323,12 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
         check_window_output(_slice(motion, at, at + n), p.index)
         at += n
     motion.info = {"frames": len(raw), "windows": len(plans), "steps": core.steps, "sampler": sampler, "w": w}
+    if contact:
+        from .contact import apply_contact  # contact.py builds on this module's Motion
+
+        info = motion.info
+        motion = apply_contact(motion, raw)
+        motion.info = {**info, "contact": "on"}
     return motion
 
 
@@ -327,13 +336,21 @@ class Reconstructor:
     """Streaming reconstruction: `push(frames)` as insole frames arrive, `flush()` at the end.
 
     Gives the same poses as `reconstruct` on the same input and noise: a window runs as soon as
-    its W frames are in; `flush` runs the clip-end window for the frames left over.
+    its W frames are in; `flush` runs the clip-end window for the frames left over. With `contact`
+    each window's new poses also go through the causal contact stage (contact.ContactStage, its
+    state carried from window to window): no latency beyond the window itself.
     """
 
     def __init__(self, model: Model, *, steps: Optional[int] = None, sampler: str = "ddpm", w: float = 1.0,
-                 seed: int = 0, noise: Optional[NoiseSource] = None, vertical_th: bool = False) -> None:
+                 seed: int = 0, noise: Optional[NoiseSource] = None, vertical_th: bool = False,
+                 contact: bool = False) -> None:
         self.model = model
         self.vertical_th = vertical_th
+        self._contact = None
+        if contact:
+            from .contact import ContactStage  # contact.py builds on this module's Motion
+
+            self._contact = ContactStage()
         self._core = _Sampler(model, steps, sampler, w, _make_noise(model, seed, noise))
         self._buf = np.empty((0, 50), F32)  # the frames of the window being filled, and beyond
         self._buf_start = 0  # session frame index of _buf[0]
@@ -397,6 +414,9 @@ class Reconstructor:
                        self._emitted, self.vertical_th)
         check_window_output(m, plan.index)
         self._root = m.root[-1].copy()
+        if self._contact is not None:
+            lo = self._emitted - self._buf_start
+            m = self._contact.process(m, self._buf[lo: lo + len(m)])
         self._emitted += len(m)
         self._windows += 1
         # keep only what the next window can need: the last W frames before the next start
@@ -409,7 +429,9 @@ class Reconstructor:
         if parts:
             return Motion.concat(parts)
         e = np.empty
-        return Motion(e((0, 22, 3), F32), e((0, 3), F32), e((0, 21, 3), F32), e((0, 66), F32), start=self._emitted)
+        extra = {"contact": e((0, 4), np.uint8), "lock": e((0, 2), F32)} if self._contact is not None else {}
+        return Motion(e((0, 22, 3), F32), e((0, 3), F32), e((0, 21, 3), F32), e((0, 66), F32), start=self._emitted,
+                      **extra)
 
 
 def recorded_noise(draws: np.ndarray, steps: int) -> RecordedNoise:
