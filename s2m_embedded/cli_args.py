@@ -12,6 +12,7 @@ from typing import Any, Dict, List, Optional
 
 from firmware_bridge.imu_frame import DEFAULT_GAIN
 
+from .contact import add_contact_argument
 from .errors import S2MError
 from .kernels import check_threads
 from .model import Model
@@ -36,6 +37,7 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vertical-th", action="store_true",
                         help="zero small vertical root displacements (the authors' vertical_th option)")
     parser.add_argument("--threads", type=int, metavar="N", help="threads for the network (default: all cores)")
+    add_contact_argument(parser)
 
 
 def add_output_arguments(parser: argparse.ArgumentParser) -> None:

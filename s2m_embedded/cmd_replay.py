@@ -6,8 +6,10 @@ RECORDING is an OpenGo text export, an `s2m run --record` file or an `.npz` with
 [F, 50] (inputs.py); with ground truth `joints` the paper's metrics are printed in cm
 (metrics.py). The output format follows each `-o` file's extension (outputs.py). Windows are
 reconstructed one at a time by the streaming `Reconstructor` (replay.py: the same numbers as
-`s2m run` on the same frames), which lets a progress bar run on stderr; the summary (frames,
-duration, steps, speed) ends on stderr.
+`s2m run` on the same frames), which lets a progress bar run on stderr; the contact stage
+(contact.py) plants the feet on each window's poses unless `--contact off`. The summary (frames,
+duration, steps, speed, skate in stance and contact agreement with and without the stage) ends on
+stderr.
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, TextIO
+from typing import Any, Dict, List, TextIO
 
 from firmware_bridge.frames import FrameTable
 
@@ -33,11 +35,12 @@ from .cli_args import (
     resolve_sampling,
 )
 from .cmd_gait import distance_line
+from .contact import consistency, format_consistency
 from .errors import S2MError
 from .inputs import ReplayInput, load_input
 from .metrics import compute_metrics, format_metrics
 from .model import Model, load_model
-from .outputs import event_records, write_outputs
+from .outputs import contact_flags, event_records, write_outputs
 from .replay import reconstruct_windows
 from .ring import PoseWriter
 from .sequence import FPS, Motion, plan_windows
@@ -101,14 +104,15 @@ def publish(ring: PoseWriter, part: Motion, frames: FrameTable, pace: float, t0:
     """Write poses to the ring: at once, or each when it is due at `pace` x real time from t0."""
     span = slice(part.start, part.start + len(part))
     if pace <= 0:
-        ring.write_many(part.global_joints, part.root, frames.t_s[span], frames.flags[span])
+        ring.write_many(part.global_joints, part.root, frames.t_s[span], frames.flags[span] | contact_flags(part))
         return
+    flags = frames.flags[span] | contact_flags(part)
     for k in range(len(part)):
         f = part.start + k
         delay = t0 + f / (FPS * pace) - time.monotonic()
         if delay > 0:
             time.sleep(delay)
-        ring.write(part.global_joints[k], part.root[k], float(frames.t_s[f]), int(frames.flags[f]))
+        ring.write(part.global_joints[k], part.root[k], float(frames.t_s[f]), int(flags[k]))
 
 
 def _config(args: argparse.Namespace, model: Model, model_file: Path, data: ReplayInput,
@@ -119,7 +123,7 @@ def _config(args: argparse.Namespace, model: Model, model_file: Path, data: Repl
         "window": model.window, "diffusion_T": model.diffusion_steps, "steps": steps, "sampler": args.sampler,
         "w": args.w, "seed": args.seed, "vertical_th": bool(args.vertical_th), "gain": data.gain, "fps": FPS,
         "frames": len(data.frames), "dropped_leading_frames": data.frames.dropped,
-        "held_frames": data.frames.held, "events": len(data.events),
+        "held_frames": data.frames.held, "events": len(data.events), "contact": args.contact,
     }
 
 
@@ -155,9 +159,11 @@ def run(args: argparse.Namespace) -> int:
             publish(ring, part, frames, args.pace, t0)
         progress.update(done)
 
+    raw_parts: List[Motion] = []
     try:
         motion = reconstruct_windows(model, frames.features, steps=args.steps, sampler=args.sampler, w=args.w,
-                                     seed=args.seed, vertical_th=args.vertical_th, on_poses=on_poses)
+                                     seed=args.seed, vertical_th=args.vertical_th, on_poses=on_poses,
+                                     contact=args.contact == "on", raw_parts=raw_parts)
     finally:
         progress.close()
         if ring is not None:
@@ -182,8 +188,18 @@ def run(args: argparse.Namespace) -> int:
         print(f"s2m replay: wrote {', '.join(str(p) for p in written)}", file=err)
     if ring is not None:
         print(f"s2m replay: published {len(motion)} poses to ring {ring.name!r} (now closed)", file=err)
+    checks = consistency(motion.global_joints, frames.features)
+    raw = Motion.concat(raw_parts)
+    if args.contact == "on":
+        raw_checks = consistency(raw.global_joints, frames.features)
+        print(f"s2m replay: contact stage: {format_consistency(checks, raw_checks)}", file=err)
+    else:
+        print(f"s2m replay: no contact stage: {format_consistency(checks)}", file=err)
     if metrics is not None:
         print(f"s2m replay: vs ground truth: {format_metrics(metrics)}", file=err)
+        if args.contact == "on":
+            raw_metrics = compute_metrics(raw.global_joints, data.truth, FPS)
+            print(f"s2m replay:   without the contact stage: {format_metrics(raw_metrics)}", file=err)
         print(json.dumps({"metrics": metrics}), file=sys.stdout)
     for p, reason in failed.items():
         print(f"s2m replay: error: output {p} failed ({reason}); the other outputs were written", file=err)

@@ -136,6 +136,7 @@ def run(args: argparse.Namespace) -> int:
         "normalizer_id": model.normalizer.id, "window": model.window, "diffusion_T": model.diffusion_steps,
         "steps": recon.steps, "sampler": args.sampler, "w": args.w, "seed": args.seed,
         "vertical_th": bool(args.vertical_th), "gain": gain, "fps": FPS, "source_kind": "live",
+        "contact": args.contact,
     }
     counters = Counters(steps=recon.steps)
     stop = threading.Event()
@@ -166,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
         frames: queue.Queue[Any] = queue.Queue()
         reader = InputThread(source, FramePipeline(gain), recorder, frames, stop, counters, args.idle_exit)
         status = StatusThread(counters, source, printer, status_done)
-        publisher = Publisher(ring, outputs, counters)
+        publisher = Publisher(ring, outputs, counters, contact=args.contact == "on")
         ports = args.port + (f" + {args.port_right}" if args.port_right else "")
         printer(f"{ports} -> {model_file.name} (W {model.window}, {recon.steps} steps {args.sampler})"
                 + (f" -> ring {ring.name!r}" if ring else "") + "; Ctrl-C to stop")

@@ -22,9 +22,10 @@ import numpy as np
 from firmware_bridge.frames import FramePipeline, ModelFrame
 from firmware_bridge.samples import Sample
 
+from .contact import ContactStage
 from .errors import S2MError
 from .live import AdaptiveReconstructor, StepGovernor
-from .outputs import FLAG_STEPS_CHANGED, StreamingOutputs
+from .outputs import FLAG_STEPS_CHANGED, StreamingOutputs, contact_flags
 from .ring import PoseWriter
 from .sequence import FPS, Motion
 from .session_file import SessionRecorder
@@ -113,10 +114,13 @@ class InputThread(threading.Thread):
 
 
 class Publisher:
-    """Poses -> ring and files, with the frames' times, flags and insole features."""
+    """Poses -> (contact stage ->) ring and files, with the frames' times, flags and insole features."""
 
-    def __init__(self, ring: Optional[PoseWriter], outputs: Optional[StreamingOutputs], counters: Counters) -> None:
+    def __init__(self, ring: Optional[PoseWriter], outputs: Optional[StreamingOutputs], counters: Counters,
+                 contact: bool = False) -> None:
         self.ring, self.outputs, self.counters = ring, outputs, counters
+        # causal, fed each window's poses as they come: adds no latency
+        self.stage: Optional[ContactStage] = ContactStage() if contact else None
         self.pending: Deque[Tuple[ModelFrame, float]] = collections.deque()  # pushed, not yet published
         self.published = 0
         self.seams: set = set()
@@ -134,10 +138,14 @@ class Publisher:
             if motion.start + k in self.seams:
                 flags[k] |= FLAG_STEPS_CHANGED
         t = np.array([f.t_s for f, _ in taken], np.float64)
+        insole = np.stack([f.features for f, _ in taken])
+        if self.stage is not None:
+            motion = self.stage.process(motion, insole)
+            flags |= contact_flags(motion)
         if self.ring is not None:
             self.ring.write_many(motion.global_joints, motion.root, t, flags)
         if self.outputs is not None:
-            self.outputs.append(motion, flags=flags, t=t, insole=np.stack([f.features for f, _ in taken]))
+            self.outputs.append(motion, flags=flags, t=t, insole=insole)
         now = time.monotonic()
         with self.counters.lock:
             self.counters.latencies.extend(now - ready for _, ready in taken)

@@ -201,3 +201,66 @@ def test_bad_input_is_refused(walk):
         stage.process(gap, clip.insole[60:90])
     with pytest.raises(S2MError, match="ease_frames"):
         contact.ContactStage(contact.ContactParams(ease_frames=0))
+
+
+def _s2m(args: list, cwd, timeout: float = 180):
+    import subprocess
+    import sys
+
+    from conftest import REPO
+
+    env = dict(__import__("os").environ)
+    env["PYTHONPATH"] = str(REPO) + (":" + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return subprocess.run([sys.executable, "-m", "s2m_embedded.cli", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_cli_contact_flag_end_to_end(tmp_path):
+    """`s2m replay` with the default stage writes the contact state (npz arrays, jsonl fields, flag
+    bits) and prints skate / agreement; `--contact off` writes the network's raw output."""
+    import json
+
+    from s2m_embedded.outputs import FLAG_CONTACT_SHIFT, FLAG_LOCK_SHIFT
+
+    clip = synthetic.make_clip(5.0, 21, segments=[("walk", 5.0)])
+    src = tmp_path / "walk.npz"
+    np.savez(src, insole=clip.insole, joints=clip.joints)
+    runs = {}
+    for mode in ("on", "off"):
+        out = tmp_path / mode
+        out.mkdir()
+        r = _s2m(["replay", str(src), "--steps", "2", "--contact", mode, "--quiet",
+                  "-o", str(out / "p.npz"), "-o", str(out / "p.jsonl")], tmp_path)
+        assert r.returncode == 0, r.stderr
+        runs[mode] = (np.load(out / "p.npz"), (out / "p.jsonl").read_text().splitlines(), r.stderr)
+    on, on_lines, on_err = runs["on"]
+    off, off_lines, off_err = runs["off"]
+    assert "contact stage: skate in stance" in on_err and "(raw " in on_err
+    assert "no contact stage" in off_err
+    assert on["contact"].shape == (len(clip.insole), 4) and on["foot_lock"].shape == (len(clip.insole), 2)
+    assert "contact" not in off.files and "foot_lock" not in off.files
+    bits = (on["flags"] >> FLAG_CONTACT_SHIFT) & 0xF
+    expect = sum(on["contact"][:, i].astype(np.uint32) << i for i in range(4))
+    np.testing.assert_array_equal(bits, expect)
+    locked = (on["flags"] >> FLAG_LOCK_SHIFT) & 0x3
+    np.testing.assert_array_equal(locked & 1, on["foot_lock"][:, 0] >= 0.5)
+    assert (off["flags"] >> FLAG_CONTACT_SHIFT).max() == 0
+    first = json.loads(on_lines[10])
+    assert first["contact"] == on["contact"][10].tolist() and len(first["lock"]) == 2
+    assert "contact" not in json.loads(off_lines[10])
+    # the stage changed only the root and the legs; the raw output's skate is what it was
+    np.testing.assert_array_equal(on["relative_joints"][:, 8:], off["relative_joints"][:, 8:])
+    assert contact.skate(on["global_joints"], clip.insole) < 0.2 * contact.skate(off["global_joints"], clip.insole)
+    config = json.loads(str(on["config"]))
+    assert config["contact"] == "on"
+
+    r = _s2m(["demo", "-o", str(tmp_path / "demo"), "--seconds", "4", "--steps", "2"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "contact stage" in r.stdout and "without the contact stage" in r.stdout
+    assert "contact" in np.load(tmp_path / "demo" / "demo.npz").files
+    r = _s2m(["demo", "-o", str(tmp_path / "raw"), "--seconds", "4", "--steps", "2", "--contact", "off"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "contact stage" not in r.stdout
+    assert "contact" not in np.load(tmp_path / "raw" / "demo.npz").files
+    r = _s2m(["replay", str(src), "--contact", "maybe"], tmp_path)
+    assert r.returncode == 2 and "--contact" in r.stderr
