@@ -29,8 +29,8 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from s2m_embedded import contact
-from s2m_embedded.cmd_replay import load_input
 from s2m_embedded.demo import default_model_path, demo_segments, held_out_clip
+from s2m_embedded.inputs import load_input
 from s2m_embedded.metrics import compute_metrics
 from s2m_embedded.model import Model, load_model
 from s2m_embedded.sequence import Motion, reconstruct
