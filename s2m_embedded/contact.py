@@ -68,7 +68,7 @@ class ContactParams:
     heel_share_off: float = 0.4  # ... until its share falls below this (push-off: the toe pivots)
     ease_frames: int = 4  # lock weights ramp over this many frames
     bias_decay: float = 0.85  # per frame, the correction velocity kept once no foot is locked
-    max_correction: float = 0.04  # m per frame: the most the root's step may differ from the model's
+    max_correction: float = 0.015  # m per frame: the most the root's step may differ from the model's
     root_follow: float = 1.0  # per frame, the share of the way the root goes to where the feet want it
     root_hold: float = 0.2  # per frame, the share of the way the root goes back to the model's path
     root_trust: float = 1.0  # each new anchor moves this share of the way to the model's root path
