@@ -135,14 +135,13 @@ def load_insole(path: PathLike) -> np.ndarray:
     if not path.is_file():
         raise WeightsError(f"{path}: --insole file not found; give an OpenGo export or an .npz with 'insole'")
     if path.suffix == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as npz:
-                if "insole" not in npz.files:
-                    raise WeightsError(f"{path}: no 'insole' array (has {', '.join(npz.files) or 'none'}); "
-                                       "store the frames as insole=[F, 50]")
-                frames = np.asarray(npz["insole"])
-        except (ValueError, OSError, EOFError) as e:
-            raise WeightsError(f"{path}: not a readable .npz ({type(e).__name__}: {e})") from None
+        from s2m_embedded import bounded
+
+        arrays = bounded.read_npz(path, 1 << 30, ".npz of insole frames", WeightsError, dtypes="biufU")
+        if "insole" not in arrays:
+            raise WeightsError(f"{path}: no 'insole' array (has {', '.join(arrays) or 'none'}); "
+                               "store the frames as insole=[F, 50]")
+        frames = arrays["insole"]
     else:
         from firmware_bridge import read_opengo  # only here: the firmware bridge is not needed otherwise
 
