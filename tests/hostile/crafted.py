@@ -297,13 +297,16 @@ def demo_manifest() -> dict:
         return json.loads(bytes(npz["__manifest__"]))
 
 
-def bundle_cases(folder: Path) -> List[Case]:
+def bundle_cases(folder: Path, only: Sequence[str] | None = None) -> List[Case]:
+    """The crafted bundles (just the cases named in `only`, if given)."""
     folder.mkdir(parents=True, exist_ok=True)
     cases: List[Case] = []
     members = demo_members()
     manifest = demo_manifest()
 
     def add(name: str, make: Callable[[Path], object]) -> None:
+        if only is not None and name not in only:
+            return
         path = folder / f"{name}.s2m.npz"
         make(path)
         cases.append((name, path))
@@ -377,13 +380,12 @@ def bundle_cases(folder: Path) -> List[Case]:
         data[at + 100] ^= 0xFF
         p.write_bytes(bytes(data))
     add("flipped_byte", crc)
-    for name, target in (("symlink_dev_zero", "/dev/zero"),):
-        path = folder / f"{name}.s2m.npz"
-        os.symlink(target, path)
-        cases.append((name, path))
-    fifo = folder / "fifo.s2m.npz"
-    os.mkfifo(fifo)
-    cases.append(("fifo", fifo))
+    if only is None or "symlink_dev_zero" in only:
+        os.symlink("/dev/zero", folder / "symlink_dev_zero.s2m.npz")
+        cases.append(("symlink_dev_zero", folder / "symlink_dev_zero.s2m.npz"))
+    if only is None or "fifo" in only:
+        os.mkfifo(folder / "fifo.s2m.npz")
+        cases.append(("fifo", folder / "fifo.s2m.npz"))
     return cases
 
 

@@ -45,8 +45,10 @@ def test_replay_stops_on_the_first_non_finite_window_and_writes_nothing(tmp_path
 
 
 def test_load_model_refuses_a_non_finite_weight_and_a_zero_std(tmp_path: Path) -> None:
-    for name in ("nan_weight", "normalizer_std_zero", "normalizer_mean_1e300"):
-        case = dict(crafted.bundle_cases(tmp_path / name))[name]
+    names = ("nan_weight", "normalizer_std_zero", "normalizer_mean_1e300")
+    cases = crafted.bundle_cases(tmp_path / "b", only=names)
+    assert len(cases) == 3
+    for _, case in cases:
         proc = s2m("info", case)
         assert proc.returncode == 2 and case.name in proc.stderr, proc.stderr
         assert "NaN or Inf" in proc.stderr or "zero or negative std" in proc.stderr, proc.stderr

@@ -49,20 +49,25 @@ def test_crafted_configs_are_refused_within_bounds(tmp_path: Path) -> None:
     assert_all_refused(run_under_limit("config", cases, tmp_path))
 
 
-def test_crafted_bundles_are_refused_within_bounds(tmp_path: Path) -> None:
-    cases = crafted.bundle_cases(tmp_path / "bundle")
+@pytest.fixture(scope="module")
+def bundle_cases(tmp_path_factory) -> List[Tuple[str, Path]]:
+    return crafted.bundle_cases(tmp_path_factory.mktemp("bundles"))
+
+
+def test_crafted_bundles_are_refused_within_bounds(bundle_cases: List[Tuple[str, Path]], tmp_path: Path) -> None:
+    cases = bundle_cases
     assert len(cases) >= 40
     assert_all_refused(run_under_limit("bundle", cases, tmp_path))
 
 
-def test_crafted_npz_recordings_are_refused_within_bounds(tmp_path: Path) -> None:
+def test_crafted_npz_recordings_are_refused_within_bounds(bundle_cases: List[Tuple[str, Path]],
+                                                          tmp_path: Path) -> None:
     """`s2m replay X.npz` reads its input with the same bounded reader: the crafted bundles (none
     has an 'insole' array, most are hostile zips) are all refused, a FIFO without blocking."""
-    cases = [(n, p) for n, p in crafted.bundle_cases(tmp_path / "rec") if not n.startswith("symlink")]
     renamed = []
-    for n, p in cases:
-        q = p.with_name(p.name.replace(".s2m.npz", ".npz"))
-        p.rename(q)
+    for n, p in bundle_cases:
+        q = tmp_path / p.name.replace(".s2m.npz", ".npz")
+        os.symlink(p, q)  # followed on open, as a user's symlink would be
         renamed.append((n, q))
     assert_all_refused(run_under_limit("recording", renamed, tmp_path))
 
@@ -90,9 +95,9 @@ def test_cli_refuses_with_one_line_and_exit_2(tool: str, tmp_path: Path) -> None
         argvs = [[sys.executable, "-m", "weights_tools.convert", str(p), "-o", str(tmp_path / "o.s2m.npz")]
                  for p in picked]
     else:
-        cases = crafted.bundle_cases(tmp_path / "b")
-        picked = [p for n, p in cases if n in ("manifest_a_list", "missing_normalizer_id", "sources_no_sha",
-                                                "plain_npy", "member_not_npy", "fifo", "member_method_99")]
+        picked = [p for _, p in crafted.bundle_cases(tmp_path / "b", only=(
+            "manifest_a_list", "missing_normalizer_id", "sources_no_sha", "plain_npy", "member_not_npy", "fifo",
+            "member_method_99"))]
         argvs = [[sys.executable, "-m", "s2m_embedded.cli", "info", str(p)] for p in picked]
     for argv in argvs:
         proc = subprocess.run(argv, capture_output=True, text=True, cwd=crafted.REPO, timeout=60)
