@@ -574,7 +574,25 @@ def _pin_legs(rel: np.ndarray, root: np.ndarray, lock: np.ndarray, ankle_target:
         out[f, knee - 1] = new_knee
         out[f, ankle - 1] = new_ankle
         out[f, toe - 1] = new_ankle + length[:, None] * u2
+    _toes_above_floor(out, root, float(np.hypot(geo.ball[0], geo.ball[1])))
     return out
+
+
+def _toes_above_floor(rel: np.ndarray, root: np.ndarray, toe_clear: float) -> None:
+    """Turn any foot bone whose toe joint would sink below its standing height up about the ankle,
+    in place (its length kept): a toe never goes through the floor."""
+    for _, _, ankle, toe in LEGS:
+        a, t = rel[:, ankle - 1], rel[:, toe - 1]
+        low = root[:, 1] + t[:, 1] < toe_clear
+        if not low.any():
+            continue
+        a, t = a[low], t[low]
+        v = t - a
+        length = np.linalg.norm(v, axis=-1)
+        want_y = np.clip(toe_clear - root[low, 1] - a[:, 1], -length, length)  # toe height above the ankle
+        horizontal = np.hypot(v[:, 0], v[:, 2])
+        scale = np.sqrt(np.maximum(length * length - want_y * want_y, 0.0)) / np.maximum(horizontal, 1e-12)
+        rel[np.nonzero(low)[0], toe - 1] = a + np.stack([v[:, 0] * scale, want_y, v[:, 2] * scale], -1)
 
 
 def _with_contact(motion: Motion, root: np.ndarray, rel: np.ndarray, contact: np.ndarray,

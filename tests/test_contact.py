@@ -81,7 +81,7 @@ def test_planted_feet_stay_put_and_root_follows(walk):
     ankle_y = np.concatenate([out.global_joints[stance[:, k], a, 1] for k, a in ((0, 3), (1, 7))])
     true_y = np.concatenate([truth[stance[:, k], a, 1] for k, a in ((0, 3), (1, 7))])
     assert abs(np.median(ankle_y) - np.median(true_y)) < 0.01
-    assert np.min(out.global_joints[:, [3, 4, 7, 8], 1]) > -0.02
+    assert np.min(out.global_joints[:, [3, 4, 7, 8], 1]) > 0.0  # no joint of a foot through the floor
     # the bone lengths are the Motion's own
     assert contact.bone_length_error(motion.global_joints, out.global_joints) < 1e-5
     # contact state: the heel and toe groups are told apart and mostly agree with the truth
@@ -264,3 +264,16 @@ def test_cli_contact_flag_end_to_end(tmp_path):
     assert "contact" not in np.load(tmp_path / "raw" / "demo.npz").files
     r = _s2m(["replay", str(src), "--contact", "maybe"], tmp_path)
     assert r.returncode == 2 and "--contact" in r.stderr
+
+
+def test_toes_never_go_through_the_floor():
+    """A model whose toes point 5 cm into the floor, in stance and in swing: the stage turns the foot
+    bones up about the ankles (lengths kept) so that no toe joint is below the floor."""
+    clip = synthetic.make_clip(6.0, 12, segments=[("walk", 6.0)])
+    j = clip.joints.astype(np.float64).copy()
+    j[:, [4, 8], 1] -= 0.05
+    raw = _motion(j)
+    assert raw.global_joints[:, [4, 8], 1].min() < -0.02
+    out = contact.apply_contact(raw, clip.insole)
+    assert out.global_joints[:, [3, 4, 7, 8], 1].min() > 0.0
+    assert contact.bone_length_error(raw.global_joints, out.global_joints) < 1e-5
