@@ -12,15 +12,16 @@ from .imu_frame import AttitudeConfig, InsoleAttitude, WorldFrameStream, samples
 from .opengo import Recording, read_opengo
 from .resample import Flag, Frame, FrameAssembler, Gap, Resampled, resample_samples
 from .samples import Sample
+from .sources import SampleSource, SourceStats, open_source
 
-_SERIAL_NAMES = ("SerialGap", "SerialSource", "SourceStats")
+_SERIAL_NAMES = ("SerialGap", "SerialSource")
 
 __all__ = [
     "BridgeError", "FEATURES", "Sample",
     "read_opengo", "Recording",
     "FrameAssembler", "Frame", "Flag", "Gap", "Resampled", "resample_samples",
     "WorldFrameStream", "InsoleAttitude", "AttitudeConfig", "samples_to_world", "to_world_frame",
-    "DiyInsole", "Calibration", *_SERIAL_NAMES,
+    "DiyInsole", "Calibration", "SampleSource", "SourceStats", "open_source", *_SERIAL_NAMES,
 ]
 
 

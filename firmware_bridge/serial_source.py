@@ -26,7 +26,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Callable, Deque, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import serial
@@ -36,6 +36,7 @@ from .features import SIDES
 from .protocol import Decoder, DecoderStats
 from .resample import Frame, FrameAssembler
 from .samples import Sample
+from .sources import SourceStats
 
 SEQ_MODULO = 1 << 16
 SEQ_HALF = SEQ_MODULO // 2
@@ -57,30 +58,6 @@ class SerialGap:
     missing: int  # samples lost according to the sequence numbers (0 when they cannot tell)
     t_us: int  # time of the first sample after the gap, on the source's timeline
     port: str
-
-
-@dataclass
-class SourceStats:
-    """Counters of a SerialSource (a snapshot: `SerialSource.stats()` returns a copy)."""
-
-    samples: int = 0  # accepted for the consumer
-    drops: int = 0  # missing sequence numbers
-    stale: int = 0  # duplicates and late samples discarded
-    wrong_port: int = 0  # a side arriving on the other side's port (swapped cables?)
-    overflows: int = 0  # oldest samples discarded because the consumer fell behind
-    reconnects: int = 0
-    resets: int = 0
-    crc_errors: int = 0
-    rejected: int = 0  # every chunk the decoders refused, CRC failures included
-    bytes_skipped: int = 0
-    samples_by_side: Dict[str, int] = field(default_factory=lambda: {s: 0 for s in SIDES})
-    drops_by_side: Dict[str, int] = field(default_factory=lambda: {s: 0 for s in SIDES})
-
-    def copy(self) -> SourceStats:
-        values = {f.name: getattr(self, f.name) for f in fields(self)}
-        values["samples_by_side"] = dict(self.samples_by_side)
-        values["drops_by_side"] = dict(self.drops_by_side)
-        return SourceStats(**values)
 
 
 class SequenceTracker:

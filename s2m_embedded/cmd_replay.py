@@ -21,8 +21,6 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List, TextIO
 
-from firmware_bridge.frames import FrameTable
-
 from . import __version__
 from .cli_args import (
     add_gain_argument,
@@ -40,10 +38,11 @@ from .errors import S2MError
 from .inputs import ReplayInput, load_input
 from .metrics import compute_metrics, format_metrics
 from .model import Model, load_model
-from .outputs import contact_flags, event_records, write_outputs
+from .outputs import event_records
 from .replay import reconstruct_windows
 from .ring import PoseWriter
 from .sequence import FPS, Motion, plan_windows
+from .sinks import ClipFiles, PoseSink, RingSink, abort_all
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -100,21 +99,6 @@ class Progress:
             self.stream.flush()
 
 
-def publish(ring: PoseWriter, part: Motion, frames: FrameTable, pace: float, t0: float) -> None:
-    """Write poses to the ring: at once, or each when it is due at `pace` x real time from t0."""
-    span = slice(part.start, part.start + len(part))
-    if pace <= 0:
-        ring.write_many(part.global_joints, part.root, frames.t_s[span], frames.flags[span] | contact_flags(part))
-        return
-    flags = frames.flags[span] | contact_flags(part)
-    for k in range(len(part)):
-        f = part.start + k
-        delay = t0 + f / (FPS * pace) - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-        ring.write(part.global_joints[k], part.root[k], float(frames.t_s[f]), int(flags[k]))
-
-
 def _config(args: argparse.Namespace, model: Model, model_file: Path, data: ReplayInput,
             steps: int) -> Dict[str, Any]:
     return {
@@ -149,14 +133,18 @@ def run(args: argparse.Namespace) -> int:
         print("s2m replay: no -o or --ring given: reconstructing for the summary only", file=err)
     total_windows = len(plan_windows(F, W))
     progress = Progress(total_windows, err, "s2m replay", enabled=not args.quiet)
-    ring = PoseWriter(args.ring, args.ring_capacity, fps=FPS) if args.ring else None
     frames = data.frames
+    events = event_records(data.events, frames.t_s, FPS) if data.events else None
+    ring = RingSink(PoseWriter(args.ring, args.ring_capacity, fps=FPS), pace=args.pace) if args.ring else None
+    files = ClipFiles(outputs, config={}, skeleton=args.skeleton, events=events)
+    sinks: List[PoseSink] = ([ring] if ring is not None else []) + [files]
 
     t0 = time.monotonic()
 
     def on_poses(part: Motion, done: int) -> None:
-        if ring is not None:
-            publish(ring, part, frames, args.pace, t0)
+        span = slice(part.start, part.start + len(part))
+        for sink in sinks:
+            sink.write(part, frames.t_s[span], frames.flags[span], frames.features[span])
         progress.update(done)
 
     raw_parts: List[Motion] = []
@@ -164,18 +152,19 @@ def run(args: argparse.Namespace) -> int:
         motion = reconstruct_windows(model, frames.features, steps=args.steps, sampler=args.sampler, w=args.w,
                                      seed=args.seed, vertical_th=args.vertical_th, on_poses=on_poses,
                                      contact=args.contact == "on", raw_parts=raw_parts)
+    except BaseException:
+        abort_all(sinks)
+        raise
     finally:
         progress.close()
-        if ring is not None:
-            ring.close()
+    if ring is not None:
+        ring.close()
     wall = time.monotonic() - t0
     steps = int(motion.info["steps"])
     metrics = compute_metrics(motion.global_joints, data.truth, FPS) if data.truth is not None else None
-    events = event_records(data.events, frames.t_s, FPS) if data.events else None
-    failed: Dict[Path, str] = {}
-    written = write_outputs(outputs, motion, config=_config(args, model, model_file, data, steps),
-                            insole=frames.features, flags=frames.flags, t=frames.t_s,
-                            skeleton=args.skeleton, metrics=metrics, events=events, failed=failed)
+    files.config = _config(args, model, model_file, data, steps)
+    files.metrics = metrics
+    written = files.close()
     duration = F / FPS
     print(f"s2m replay: {path.name}: {F} frames ({duration:.2f} s at 30 Hz), {motion.info['windows']} windows "
           f"x {steps} steps ({args.sampler}, w {args.w:g}) in {wall:.2f} s = {duration / max(wall, 1e-9):.1f}x "
@@ -201,6 +190,6 @@ def run(args: argparse.Namespace) -> int:
             raw_metrics = compute_metrics(raw.global_joints, data.truth, FPS)
             print(f"s2m replay:   without the contact stage: {format_metrics(raw_metrics)}", file=err)
         print(json.dumps({"metrics": metrics}), file=sys.stdout)
-    for p, reason in failed.items():
+    for p, reason in files.failed.items():
         print(f"s2m replay: error: output {p} failed ({reason}); the other outputs were written", file=err)
-    return 1 if failed else 0
+    return 1 if files.failed else 0

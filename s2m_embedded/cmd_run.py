@@ -1,7 +1,11 @@
-"""`s2m run`: live reconstruction from serial insoles into a shared-memory ring and files.
+"""`s2m run`: live reconstruction from insoles into a shared-memory ring and files.
 
-    s2m run --model BUNDLE --port /dev/ttyACM0 [--port-right URL] [--steps N] [--ring poses]
-            [--record session.txt] [-o session.npz -o session.bvh]
+    s2m run --model BUNDLE --source SPEC [--steps N] [--ring poses] [--record session.txt]
+            [-o session.npz -o session.bvh]
+    s2m run --port /dev/ttyACM0 [--port-right URL] ...       (serial, the same as --source PORT)
+
+SPEC names the input (firmware_bridge.sources): a serial device or pyserial URL, `i2c:LEFT,RIGHT`
+for DIY insoles on two I2C buses, `udp://` or `tcp://` for a network stream.
 
 The session's threads are in live_session.py, the step lowering when it falls behind in live.py
 (the first pose after a change is flagged outputs.FLAG_STEPS_CHANGED), the status line in
@@ -21,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import queue
 import signal
 import sys
@@ -33,6 +36,7 @@ from typing import Any, Dict, List, Optional
 
 from firmware_bridge.frames import FramePipeline
 from firmware_bridge.imu_frame import DEFAULT_GAIN
+from firmware_bridge.sources import SampleSource, SourceOptions, check_source, open_source, source_kind
 
 from . import __version__
 from .cli_args import (
@@ -53,18 +57,25 @@ from .outputs import StreamingOutputs
 from .ring import PoseWriter
 from .sequence import FPS
 from .session_file import SessionRecorder
+from .sinks import PoseSink, RingSink, StreamingFiles, abort_all, close_all
 from .status import Counters, Printer, StatusThread
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--port", required=True, metavar="URL",
-                        help="serial device of the insoles (/dev/ttyACM0) or a pyserial URL (socket://host:port)")
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument("--source", metavar="SPEC",
+                       help="where the samples come from: /dev/ttyACM0 or a pyserial URL (serial), "
+                       "i2c:/dev/i2c-1,/dev/i2c-3 (DIY insoles: left, right bus), udp://HOST:PORT, tcp://HOST:PORT")
+    where.add_argument("--port", metavar="URL",
+                       help="serial device of the insoles (/dev/ttyACM0) or a pyserial URL (socket://host:port)")
     parser.add_argument("--port-right", metavar="URL",
                         help="a second port for the right insole (then --port is the left one)")
     parser.add_argument("--clock", choices=("device", "host"),
                         help="sample timestamps: device clock (default with one port) or host clock "
                         "(default with two ports: independent devices)")
     parser.add_argument("--baud", type=int, default=460_800, help="baud rate (default 460800)")
+    parser.add_argument("--columns", metavar="FILE",
+                        help="network sources: the column map of the stream's records (firmware_bridge/MOTICON.md)")
     parser.add_argument("--record", metavar="FILE",
                         help="record the raw input to FILE (replayable by s2m replay and s2m simulate)")
     parser.add_argument("--min-steps", type=int, default=1, metavar="N",
@@ -80,11 +91,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_gain_argument(parser)
 
 
-def _check_port(url: str, wait: bool) -> None:
-    if "://" in url or wait:
-        return
-    if not os.path.exists(url):
-        raise S2MError(f"--port {url}: no such device; check the path (ls /dev/tty*) or pass --wait-for-port")
+def _source_spec(args: argparse.Namespace) -> str:
+    spec = args.source if args.source is not None else args.port
+    if args.port_right and source_kind(spec) != "serial":
+        raise S2MError(f"--port-right: only for serial ports; {spec} is not one")
+    return spec
+
+
+def _source_options(args: argparse.Namespace) -> SourceOptions:
+    return SourceOptions(clock=args.clock, baudrate=args.baud, right=args.port_right, wait=args.wait_for_port,
+                         columns=args.columns)
 
 
 def _check_args(args: argparse.Namespace) -> None:
@@ -104,34 +120,34 @@ def _check_args(args: argparse.Namespace) -> None:
             raise S2MError(f"--record {record}: also given as -o; choose another name")
 
 
-def _meta(args: argparse.Namespace, model_file: Path, steps: int, clock: str, gain: float) -> Dict[str, str]:
+def _meta(args: argparse.Namespace, spec: str, model_file: Path, steps: int, clock: str,
+          gain: float) -> Dict[str, str]:
     meta = {"Recorded by": f"s2m run {__version__}", "Start time": datetime.now().astimezone().isoformat(),
-            "Port": args.port, "Clock": clock, "Gain": repr(gain), "Model": str(model_file), "Steps": str(steps),
+            "Source": spec, "Clock": clock, "Gain": repr(gain), "Model": str(model_file), "Steps": str(steps),
             "Sampler": args.sampler, "Seed": str(args.seed), "Guidance": repr(args.w)}
+    if source_kind(spec) == "serial":
+        meta["Port"] = spec
     if args.port_right:
         meta["Port right"] = args.port_right
     return meta
 
 
 def run(args: argparse.Namespace) -> int:
-    from firmware_bridge.serial_source import SerialSource  # pyserial: only `s2m run` needs it
-
     _check_args(args)
     outputs_paths = check_output_args(args)
-    _check_port(args.port, args.wait_for_port)
-    if args.port_right:
-        _check_port(args.port_right, args.wait_for_port)
+    spec = _source_spec(args)
+    check_source(spec, _source_options(args))
     model_file = model_path(args.model)
     model = load_model(model_file, threads=args.threads)
     resolve_sampling(args, model)
     gain = DEFAULT_GAIN if args.gain is None else args.gain
-    clock = args.clock or ("host" if args.port_right else "device")
+    clock = args.clock or ("host" if args.port_right or source_kind(spec) == "i2c" else "device")
     printer = Printer(sys.stderr)
     recon = AdaptiveReconstructor(model, steps=args.steps, sampler=args.sampler, w=args.w, seed=args.seed,
                                   vertical_th=args.vertical_th)
     governor = StepGovernor(recon.steps, args.min_steps)
     config: Dict[str, Any] = {
-        "command": "s2m run", "version": __version__, "port": args.port, "port_right": args.port_right,
+        "command": "s2m run", "version": __version__, "source": spec, "port_right": args.port_right,
         "clock": clock, "record": args.record, "model": str(model_file), "model_name": model.config.get("name"),
         "normalizer_id": model.normalizer.id, "window": model.window, "diffusion_T": model.diffusion_steps,
         "steps": recon.steps, "sampler": args.sampler, "w": args.w, "seed": args.seed,
@@ -148,28 +164,34 @@ def run(args: argparse.Namespace) -> int:
         signalled.append(signal.Signals(signum).name)
         stop.set()
 
-    ring: Optional[PoseWriter] = None
+    ring: Optional[RingSink] = None
+    sinks: List[PoseSink] = []
     outputs: Optional[StreamingOutputs] = None
     recorder: Optional[SessionRecorder] = None
-    source = None
+    source: Optional[SampleSource] = None
     reader: Optional[InputThread] = None
     finished = False
     status_done = threading.Event()
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        ring = PoseWriter(args.ring, args.ring_capacity, fps=FPS) if args.ring else None
-        outputs = StreamingOutputs(outputs_paths, fps=FPS, config=config, skeleton=args.skeleton,
-                                   report=lambda line: printer(f"error: {line}")) if outputs_paths else None
-        recorder = SessionRecorder(args.record, _meta(args, model_file, recon.steps, clock, gain),
+        if args.ring:
+            ring = RingSink(PoseWriter(args.ring, args.ring_capacity, fps=FPS))
+            sinks.append(ring)
+        if outputs_paths:
+            outputs = StreamingOutputs(outputs_paths, fps=FPS, config=config, skeleton=args.skeleton,
+                                       report=lambda line: printer(f"error: {line}"))
+            sinks.append(StreamingFiles(outputs))
+        recorder = SessionRecorder(args.record, _meta(args, spec, model_file, recon.steps, clock, gain),
                                    report=lambda line: printer(f"error: {line}")) if args.record else None
-        source = SerialSource(args.port, url_right=args.port_right, baudrate=args.baud, clock=clock,
-                              reconnect=True)
+        options = _source_options(args)
+        options.clock = clock
+        source = open_source(spec, options)
         frames: queue.Queue[Any] = queue.Queue()
         reader = InputThread(source, FramePipeline(gain), recorder, frames, stop, counters, args.idle_exit)
         status = StatusThread(counters, source, printer, status_done)
-        publisher = Publisher(ring, outputs, counters, contact=args.contact == "on")
-        ports = args.port + (f" + {args.port_right}" if args.port_right else "")
-        printer(f"{ports} -> {model_file.name} (W {model.window}, {recon.steps} steps {args.sampler})"
+        publisher = Publisher(sinks, counters, contact=args.contact == "on")
+        inputs = spec + (f" + {args.port_right}" if args.port_right else "")
+        printer(f"{inputs} -> {model_file.name} (W {model.window}, {recon.steps} steps {args.sampler})"
                 + (f" -> ring {ring.name!r}" if ring else "") + "; Ctrl-C to stop")
         reader.start()
         status.start()
@@ -185,11 +207,9 @@ def run(args: argparse.Namespace) -> int:
                     "no poses")
         status_done.set()
         status.join()
-        if ring is not None:
-            ring.close()
         config["step_changes"] = [list(c) for c in recon.changes]
         config["frames"] = publisher.published
-        written = outputs.close() if outputs is not None else []
+        written = close_all(sinks)  # the ring first: its readers see the end while the files are written
         finished = True
         _summary(printer, signalled, reader, source, counters, recon, publisher, written, recorder, ring,
                  time.monotonic() - t_start)
@@ -212,17 +232,14 @@ def run(args: argparse.Namespace) -> int:
                 source.close()
             if reader is not None and reader.is_alive():
                 reader.join(timeout=5.0)  # it owns the recorder until it ends
-            if outputs is not None:
-                outputs.abort()
+            abort_all(sinks)
             if recorder is not None:
                 recorder.abort()
-        if ring is not None:
-            ring.close()
 
 
 def _summary(printer: Printer, signalled: List[str], reader: InputThread, source: Any, counters: Counters,
              recon: AdaptiveReconstructor, publisher: Publisher, written: List[Path],
-             recorder: Optional[SessionRecorder], ring: Optional[PoseWriter], wall_s: float) -> None:
+             recorder: Optional[SessionRecorder], ring: Optional[RingSink], wall_s: float) -> None:
     why = signalled[0] if signalled else ("input idle" if reader.ended_idle else "duration reached")
     stats = source.stats()
     steps = " -> ".join([str(c[1]) for c in recon.changes] + [str(recon.steps)])

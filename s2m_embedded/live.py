@@ -101,10 +101,9 @@ class AdaptiveReconstructor:
             if k <= len(m):
                 # root of frame skip_until - 1: the published one against this reconstructor's own
                 self._offset = (self._last_root - m.root[k - 1]).astype(F32)
-            m = _slice(m, min(k, len(m)))
+            m = m.frames(min(k, len(m)))
             start = self._skip_until
-        m = Motion(m.global_joints + self._offset, m.root + self._offset, m.relative_joints, m.poses_normalized,
-                   fps=m.fps, start=start)
+        m = m.shifted(self._offset, start=start)
         if len(m):
             self.emitted = start + len(m)
             self._last_root = m.root[-1].copy()
@@ -114,19 +113,13 @@ class AdaptiveReconstructor:
         return m
 
 
-def _slice(m: Motion, k: int) -> Motion:
-    return Motion(m.global_joints[k:], m.root[k:], m.relative_joints[k:], m.poses_normalized[k:], fps=m.fps,
-                  start=m.start + k)
-
-
 def _join(parts: List[Motion], emitted: int) -> Motion:
     parts = [p for p in parts if len(p)]
     if parts:
         joined = Motion.concat(parts)
         joined.start = parts[0].start
         return joined
-    e = np.empty
-    return Motion(e((0, 22, 3), F32), e((0, 3), F32), e((0, 21, 3), F32), e((0, 66), F32), start=emitted)
+    return Motion.empty(emitted)
 
 
 class StepGovernor:

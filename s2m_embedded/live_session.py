@@ -1,9 +1,9 @@
 """The threads of a live session, between a sample source and the pose outputs.
 
-    source reader thread(s)  (e.g. SerialSource: read, decode, sequence/clock checks; never wait for us)
+    source thread(s)         (a firmware_bridge.sources.SampleSource: read, decode, check; never wait for us)
         -> InputThread       (record raw sample -> IMU to world frame -> 30 Hz frames -> gap filling)
         -> frame queue
-        -> run_session       (main thread: one window per push -> Publisher -> ring + streaming files)
+        -> run_session       (main thread: one window per push -> Publisher -> pose sinks)
     StatusThread             (status.py: one status line on stderr every second)
 
 Reading the input never waits for the network: the reader threads buffer samples while the main
@@ -15,20 +15,21 @@ import collections
 import queue
 import threading
 import time
-from typing import Any, Deque, Dict, List, Optional, Tuple
+from typing import Any, Deque, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from firmware_bridge.frames import FramePipeline, ModelFrame
 from firmware_bridge.samples import Sample
+from firmware_bridge.sources import SampleSource
 
 from .contact import ContactStage
 from .errors import S2MError
 from .live import AdaptiveReconstructor, StepGovernor
-from .outputs import FLAG_STEPS_CHANGED, StreamingOutputs, contact_flags
-from .ring import PoseWriter
+from .outputs import FLAG_STEPS_CHANGED, contact_flags
 from .sequence import FPS, Motion
 from .session_file import SessionRecorder
+from .sinks import PoseSink
 from .status import Counters, Printer
 
 FLUSH_PERIOD_S = 1.0  # recording and output files are handed to the OS this often
@@ -38,7 +39,7 @@ END = object()  # end of the frame stream
 class InputThread(threading.Thread):
     """Sample source -> (recording) -> FramePipeline -> frame queue, until `stop` is set."""
 
-    def __init__(self, source: Any, pipeline: FramePipeline, recorder: Optional[SessionRecorder],
+    def __init__(self, source: SampleSource, pipeline: FramePipeline, recorder: Optional[SessionRecorder],
                  frames: queue.Queue[Any], stop: threading.Event, counters: Counters,
                  idle_exit_s: Optional[float]) -> None:
         super().__init__(name="s2m-input", daemon=True)
@@ -114,11 +115,10 @@ class InputThread(threading.Thread):
 
 
 class Publisher:
-    """Poses -> (contact stage ->) ring and files, with the frames' times, flags and insole features."""
+    """Poses -> (contact stage ->) every sink, with the frames' times, flags and insole features."""
 
-    def __init__(self, ring: Optional[PoseWriter], outputs: Optional[StreamingOutputs], counters: Counters,
-                 contact: bool = False) -> None:
-        self.ring, self.outputs, self.counters = ring, outputs, counters
+    def __init__(self, sinks: Sequence[PoseSink], counters: Counters, contact: bool = False) -> None:
+        self.sinks, self.counters = list(sinks), counters
         # causal, fed each window's poses as they come: adds no latency
         self.stage: Optional[ContactStage] = ContactStage() if contact else None
         self.pending: Deque[Tuple[ModelFrame, float]] = collections.deque()  # pushed, not yet published
@@ -142,17 +142,16 @@ class Publisher:
         if self.stage is not None:
             motion = self.stage.process(motion, insole)
             flags |= contact_flags(motion)
-        if self.ring is not None:
-            self.ring.write_many(motion.global_joints, motion.root, t, flags)
-        if self.outputs is not None:
-            self.outputs.append(motion, flags=flags, t=t, insole=insole)
+        for sink in self.sinks:
+            sink.write(motion, t, flags, insole)
         now = time.monotonic()
         with self.counters.lock:
             self.counters.latencies.extend(now - ready for _, ready in taken)
             self.counters.poses += n
         self.published += n
-        if self.outputs is not None and now - self._last_flush > FLUSH_PERIOD_S:
-            self.outputs.flush()
+        if now - self._last_flush > FLUSH_PERIOD_S:
+            for sink in self.sinks:
+                sink.flush()
             self._last_flush = now
 
 

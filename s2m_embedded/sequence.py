@@ -56,6 +56,25 @@ class Motion:
         return len(self.root)
 
     @staticmethod
+    def empty(start: int = 0, fps: float = FPS) -> Motion:
+        """No poses, placed at session frame `start`."""
+        e = np.empty
+        return Motion(e((0, 22, 3), F32), e((0, 3), F32), e((0, 21, 3), F32), e((0, 66), F32), fps=fps, start=start)
+
+    def frames(self, a: int, b: Optional[int] = None) -> Motion:
+        """Poses a..b-1 (counted from this motion's first), keeping their session frame numbers."""
+        extra = {k: getattr(self, k)[a:b] for k in ("contact", "lock") if getattr(self, k) is not None}
+        return Motion(self.global_joints[a:b], self.root[a:b], self.relative_joints[a:b], self.poses_normalized[a:b],
+                      fps=self.fps, start=self.start + a, **extra)
+
+    def shifted(self, offset: Optional[np.ndarray] = None, start: Optional[int] = None) -> Motion:
+        """The same poses moved by `offset` [3] (metres, world frame) and/or numbered from `start`."""
+        off = np.zeros(3, F32) if offset is None else np.asarray(offset, F32)
+        return Motion(self.global_joints + off, self.root + off, self.relative_joints, self.poses_normalized,
+                      fps=self.fps, start=self.start if start is None else start, contact=self.contact,
+                      lock=self.lock)
+
+    @staticmethod
     def concat(parts: Sequence[Motion]) -> Motion:
         parts = [p for p in parts if len(p)]
         if not parts:
@@ -229,8 +248,7 @@ def _to_motion(model: Model, disp: np.ndarray, x0: np.ndarray, root0: np.ndarray
 
 
 def _slice(m: Motion, a: int, b: int) -> Motion:
-    return Motion(m.global_joints[a:b], m.root[a:b], m.relative_joints[a:b], m.poses_normalized[a:b],
-                  start=m.start + a)
+    return m.frames(a, b)
 
 
 def _check_insole(insole_raw: np.ndarray, where: str = "insole") -> np.ndarray:

@@ -12,11 +12,12 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Deque, Dict, List, TextIO, Tuple
+from typing import Deque, Dict, List, TextIO, Tuple
 
 import numpy as np
 
 from firmware_bridge.features import SIDES
+from firmware_bridge.sources import SampleSource
 
 STATUS_PERIOD_S = 1.0
 CLOCK_SPAN_S = 3.0  # the input's pace (source seconds per wall second) is measured over this
@@ -74,7 +75,7 @@ class Printer:
 
 
 class StatusThread(threading.Thread):
-    def __init__(self, counters: Counters, source: Any, printer: Printer, done: threading.Event) -> None:
+    def __init__(self, counters: Counters, source: SampleSource, printer: Printer, done: threading.Event) -> None:
         super().__init__(name="s2m-status", daemon=True)
         self.counters, self.source, self.printer, self.done = counters, source, printer, done
         self.margin = float("nan")
