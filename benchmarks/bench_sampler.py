@@ -1,4 +1,4 @@
-"""Sampler benchmark (issue 3): the same as `s2m bench`; run `python benchmarks/bench_sampler.py --help`."""
+"""Sampler benchmark: the same as `s2m bench`; run `python benchmarks/bench_sampler.py --help`."""
 import sys
 
 from s2m_embedded.cli import main as cli_main

@@ -1,4 +1,4 @@
-"""Quality of the bundled demo model on held-out synthetic clips (issue 6, point 4).
+"""Quality of the bundled demo model on held-out synthetic clips.
 
     python benchmarks/demo_quality.py [--model BUNDLE] [--clips 8] [--seconds 30] [--steps 20 200]
                                       [--walks 3] [--walk-seconds 60] [--json results.json]

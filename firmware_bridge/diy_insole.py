@@ -1,6 +1,6 @@
 """A DIY insole on one I2C bus: 16 force-sensing cells on four ADS1115, one IMU -> `Sample`s.
 
-Wiring assumed: cell k (0..15, the feature order of REFERENCE §1: 0..7 heel/mid-foot, 8..15
+Wiring assumed: cell k (0..15, the feature order of docs/authors-model.md §1: 0..7 heel/mid-foot, 8..15
 fore-foot) on ADC `k // 4` (addresses 0x48..0x4B by default), input AIN`k % 4`, each cell in a
 voltage divider whose output rises with load. The four ADCs convert in parallel, so a scan is
 four conversion times (4.7 ms at 860 samples/s): fast enough for 100 Hz.

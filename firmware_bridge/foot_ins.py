@@ -8,7 +8,7 @@ so IMU z is up out of the sole and x runs along the insole, pitched toe-down by 
 heel drop; at push-off both feet read w_y ~ +350 deg/s (toe-down pitch), through swing w_y
 averages -110 to -140 deg/s on both feet (toes coming up), and a heel strike jolts a_z to ~2 g
 with a_x < 0 (the foot braking). Pitch rates of the same sign on both feet are what a mirror
-image gives. The left insole is a mirror image (REFERENCE §1): its local y is negated, and with it
+image gives. The left insole is a mirror image (docs/authors-model.md §1): its local y is negated, and with it
 the angular rate's x and z (an axial vector under a mirror), which makes both local frames
 right-handed (the same convention as `imu_frame`):
     left:  a = (a_x, -a_y, a_z),  w = (-w_x, w_y, -w_z);   right: unchanged;  w in rad/s.

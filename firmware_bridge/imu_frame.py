@@ -1,10 +1,10 @@
 """The in-the-wild IMU frame: insole acceleration rotated into the world frame (Y up, gravity removed).
 
-The model wants world-frame, gravity-free acceleration (REFERENCE §1); insoles report it in their
+The model wants world-frame, gravity-free acceleration (docs/authors-model.md §1); insoles report it in their
 own IMU frame. The authors' dataset used the motion-captured foot orientation; in the wild the
 orientation comes from the insole itself, per side:
 
-1. Axis convention. The LEFT insole's local Y is negated before rotating (REFERENCE §1). That
+1. Axis convention. The LEFT insole's local Y is negated before rotating (docs/authors-model.md §1). That
    mirror turns the left sensor frame into a left-handed one; for the orientation to stay a
    proper rotation, the angular rate (a pseudo-vector) is mirrored with it: a mirror that negates
    Y maps a rate (x, y, z) to (-x, y, -z). Output angular rate stays untouched, in the IMU frame.

@@ -257,7 +257,7 @@ class Recording:
     def world_frames(self, rate: float = 30.0, max_gap_s: float = 0.2, *, gain: float = DEFAULT_GAIN,
                      calibration_s: float = DEFAULT_CALIBRATION_S, return_flags: bool = False,
                      **tuning: object) -> Union[np.ndarray, Tuple[np.ndarray, np.ndarray]]:
-        """[F, 50] frames for the model: world-frame, gravity-free acceleration (REFERENCE §1)."""
+        """[F, 50] frames for the model: world-frame, gravity-free acceleration (docs/authors-model.md §1)."""
         result = self.world_resampled(rate, max_gap_s, gain=gain, calibration_s=calibration_s, **tuning)
         return (result.features, result.flags) if return_flags else result.features
 

@@ -162,7 +162,7 @@ def _self_attention(prefix: str, d: int) -> Dict[str, Shape]:
 
 
 def expected_shapes(config: Dict[str, Any]) -> Dict[str, Dict[str, Shape]]:
-    """network -> {authors' key: shape} for every tensor but `normalizer_id` (REFERENCE §2)."""
+    """network -> {authors' key: shape} for every tensor but `normalizer_id` (docs/authors-model.md §2)."""
     d, dff, L = config["hidden_dim"], config["transformer_d_ff"], config["num_layers"]
     W, T = config["input_T"], config["diffusion_T"]
     dk = d // CROSS_HEADS

@@ -85,7 +85,7 @@ def foot_loads(insole: np.ndarray) -> np.ndarray:
     (real insoles report the force, not the cell areas)."""
     a = np.asarray(insole, np.float64)
     if a.ndim != 2 or a.shape[1] != 2 * PER_SIDE:
-        raise S2MError(f"insole has shape {list(a.shape)}, [frames, 50] expected (REFERENCE §1)")
+        raise S2MError(f"insole has shape {list(a.shape)}, [frames, 50] expected (docs/authors-model.md §1)")
     out = np.empty((len(a), 2, 3))
     for s in range(2):
         o = s * PER_SIDE

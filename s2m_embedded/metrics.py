@@ -1,4 +1,4 @@
-"""The paper's accuracy metrics (REFERENCE §5, Table 1), in centimetres.
+"""The paper's accuracy metrics (docs/authors-model.md §5, Table 1), in centimetres.
 
 All four compare predicted and ground-truth global joints [F, 22, 3] (metres, Y up, joint 0 = root):
 
@@ -7,7 +7,7 @@ All four compare predicted and ground-truth global joints [F, 22, 3] (metres, Y 
 - MPJPE_legs: the same over the leg joints 1-8 (hips to toes of both legs);
 - MPJVE_legs: mean distance of the leg joints' root-relative velocities, (p[f] - p[f-1]) * fps, cm/s;
 - MRPE: mean distance of the root positions. The model's root starts at the origin and its height is
-  relative (REFERENCE §1), so both trajectories are first moved to start at their frame 0.
+  relative (docs/authors-model.md §1), so both trajectories are first moved to start at their frame 0.
 
 Frames where the ground truth is not finite (mocap dropouts) are left out of every mean (a velocity
 needs both of its frames).

@@ -1,7 +1,7 @@
 """Noise sources for the sampler: `noise(window, k) -> float32 [W, 63]`.
 
 k = 0 is the window's starting x_T, k = 1..S the draw of its S steps in sampling order (for the
-authors' 200-step chain this is their order: REFERENCE §5). Each window draws from its own
+authors' 200-step chain this is their order: docs/authors-model.md §5). Each window draws from its own
 stream, so a window's noise does not depend on how windows are batched or streamed: the same
 seed gives the same motion offline and live.
 """

@@ -1,4 +1,4 @@
-"""The authors' z-score normalizer (REFERENCE §1): insole features and poses in and out of model units."""
+"""The authors' z-score normalizer (docs/authors-model.md §1): insole features and poses in and out of model units."""
 from __future__ import annotations
 
 from dataclasses import dataclass

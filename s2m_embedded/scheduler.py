@@ -4,7 +4,7 @@ A scheduler is its `timesteps` (the network's t, in sampling order, T first) plu
 `step(x0_pred, t, x, z) -> x at the next (lower) noise level`. A reduced step count is a
 property of the scheduler alone: the network is always called with the original t.
 
-The tables are built in float32 exactly as the authors do (REFERENCE §4): linspace, cumprod and
+The tables are built in float32 exactly as the authors do (docs/authors-model.md §4): linspace, cumprod and
 the divisions all in float32. It matters: their c1[1] is 0.99983, not 1.
 """
 from __future__ import annotations

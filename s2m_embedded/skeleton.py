@@ -14,7 +14,7 @@ import numpy as np
 
 from .errors import S2MError
 
-# index: name <- parent, as in the UnderPressure BVH skeletons (REFERENCE §1). The order is a depth-first
+# index: name <- parent, as in the UnderPressure BVH skeletons (docs/authors-model.md §1). The order is a depth-first
 # walk of the hierarchy (children in index order), so it is also the order of a BVH's MOTION columns.
 JOINT_NAMES: Tuple[str, ...] = (
     "Hips",

@@ -1,4 +1,4 @@
-"""Issue 2: torch-free conversion of official-format model directories, and refusal of bad ones."""
+"""Torch-free conversion of official-format model directories, and refusal of bad ones."""
 from __future__ import annotations
 
 import json

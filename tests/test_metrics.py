@@ -1,4 +1,4 @@
-"""The paper's metrics (REFERENCE §5) on poses whose errors are known by construction."""
+"""The paper's metrics (docs/authors-model.md §5) on poses whose errors are known by construction."""
 from __future__ import annotations
 
 import numpy as np

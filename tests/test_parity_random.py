@@ -1,4 +1,4 @@
-"""Issues 2 and 3: NumPy runtime against the independent PyTorch reference, random weights,
+"""The NumPy runtime against the independent PyTorch reference, random weights,
 configs other than the authors' (d, layers, heads, W, T), after torch.save -> torch-free
 reader -> bundle -> load_model."""
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 3: the sampler and whole-sequence reconstruction."""
+"""The sampler and whole-sequence reconstruction."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -61,7 +61,7 @@ def test_tables_are_the_authors_float32_ones() -> None:
     betas = torch.cat([torch.zeros(1), torch.linspace(1e-4, 0.02, T)])
     np.testing.assert_array_equal(alpha_bar_table(T), torch.cumprod(1 - betas, 0).numpy())
     c1, _, sigma = DDPM(T).coefficients(1)
-    assert abs(float(c1) - 0.99983) < 1e-5 and sigma == 0  # the float32 quirk of REFERENCE §4
+    assert abs(float(c1) - 0.99983) < 1e-5 and sigma == 0  # the float32 quirk of docs/authors-model.md §4
 
 
 def test_respaced_schedules() -> None:

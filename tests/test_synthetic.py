@@ -273,7 +273,7 @@ def test_world_acceleration_is_the_second_derivative_of_the_imu_position(mixed, 
 
 
 def test_reference_recipe_turns_raw_imu_acceleration_into_the_model_input(walk):
-    """REFERENCE §1: negate the left local Y, rotate by the foot orientation, subtract 1 g on Y."""
+    """docs/authors-model.md §1: negate the left local Y, rotate by the foot orientation, subtract 1 g on Y."""
     for c in (walk, make_clip(6.0, seed=9, noise=False)):
         for f, side in enumerate(SIDES):
             raw = c.insole_100_imu_frame[:, ACC[side]].astype(np.float64)

@@ -239,7 +239,7 @@ def test_respaced_ddpm_posterior_is_consistent(steps: int) -> None:
     ab = sched.tables.alpha_bars.double()
     for t, s in zip(sched.timesteps, sched.timesteps[1:] + [0]):
         c1, c2, sigma = (float(v) for v in sched._coefficients[t])
-        # 2.5e-4: the authors' float32 tables miss the identity by 1.7e-4 at t = 1 (REFERENCE §4).
+        # 2.5e-4: the authors' float32 tables miss the identity by 1.7e-4 at t = 1 (docs/authors-model.md §4).
         assert abs(c1 + c2 * float(ab[t]) ** 0.5 - float(ab[s]) ** 0.5) < 2.5e-4
         assert abs(sigma ** 2 + c2 ** 2 * (1 - float(ab[t])) - (1 - float(ab[s]))) < 2e-5
 

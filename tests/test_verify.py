@@ -1,4 +1,4 @@
-"""Issue 7: `s2m verify MODEL_DIR BUNDLE`, run as a real subprocess on real model directories.
+"""`s2m verify MODEL_DIR BUNDLE`, run as a real subprocess on real model directories.
 
 A correct bundle passes (official fixture, random models of other sizes); a bundle whose numbers
 differ fails and names the network; a bundle of other files fails the sha256 check; unusable

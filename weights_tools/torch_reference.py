@@ -1,10 +1,10 @@
 """An independent PyTorch reference of Step2Motion, key-compatible with the authors' checkpoints.
 
-Written from ../shared/REFERENCE.md (not from the authors' code). It is the yardstick the NumPy
+Written from the facts in docs/authors-model.md (not from the authors' code). It is the yardstick the NumPy
 runtime is checked against (`s2m verify`, the parity tests), so it favours plainness over speed.
 
 Three networks, each an `nn.Module` whose `state_dict()` has exactly the authors' keys, shapes,
-dtypes and order (REFERENCE §2):
+dtypes and order (docs/authors-model.md §2):
 
 - `Denoiser`               <-> `model_prior.pth`  (x_t, t, optional insole conditioning -> x0)
 - `Conditioning`           <-> `model.pth`        (insole embeddings + per-layer cross-attention)
@@ -32,7 +32,7 @@ from torch import nn
 
 from weights_tools.errors import WeightsError
 
-# Pose layout (REFERENCE §1): x is the 63-vector of root-relative joints 1..21.
+# Pose layout (docs/authors-model.md §1): x is the 63-vector of root-relative joints 1..21.
 LEFT_LEG = slice(0, 12)
 RIGHT_LEG = slice(12, 24)
 BODY = slice(24, 63)
@@ -357,7 +357,7 @@ class RefNormalizer:
 
 
 def authors_normalizer_id(stats: Dict[str, torch.Tensor]) -> int:
-    """The authors' id: Python hash() of the sum of the six means (REFERENCE §1).
+    """The authors' id: Python hash() of the sum of the six means (docs/authors-model.md §1).
 
     Each mean is a float32 torch reduction turned into a Python float, and the six are summed as
     Python floats in this order; this reproduces the official fixture's id exactly (summing the
@@ -778,7 +778,7 @@ def global_joints_from_poses(poses: torch.Tensor) -> torch.Tensor:
 def reconstruct_sequence(models: RefModels, insole_raw: ArrayLike, *, steps: Optional[int] = None,
                          sampler: str = "ddpm", w: float = 1.0, noise: NoiseLike = None, seed: int = 0,
                          vertical_th: bool = False, condition_per_step: bool = False) -> RefSequence:
-    """The authors' test loop (REFERENCE §5), quirks included, on raw insole data [F, 50].
+    """The authors' test loop (docs/authors-model.md §5), quirks included, on raw insole data [F, 50].
 
     noise: None (torch.Generator seeded with `seed`), recorded draws [N, W, 63] consumed in order,
     or a callable (window, k) -> [W, 63].

@@ -1,4 +1,4 @@
-"""Read `torch.save` files (the zip format, REFERENCE §2) into NumPy arrays, without torch.
+"""Read `torch.save` files (the zip format, docs/authors-model.md §2) into NumPy arrays, without torch.
 
 A torch checkpoint is a zip: `<top>/data.pkl` (a pickle), `<top>/data/<key>` (raw tensor storages),
 `<top>/byteorder`. The pickle is a program for a stack machine and would run any callable it

@@ -2,7 +2,7 @@
 
     python -m weights_tools.train_demo --out /tmp/demo_model --minutes 30 --seed 2200
 
-The authors' recipe (REFERENCE §4), on synthetic clips (firmware_bridge.synthetic):
+The authors' recipe (docs/authors-model.md §4), on synthetic clips (firmware_bridge.synthetic):
 - denoiser + conditioning: x0 prediction, L1 loss, t ~ U{0..T} like the authors, the insole
   embeddings zeroed (c_mask = 0, positional table kept) for a random p_uncond = 0.2 of the windows;
 - displacement predictor: MSE on the normalized root displacement + 0.001 x the MSE of its

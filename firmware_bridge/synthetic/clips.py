@@ -13,7 +13,7 @@ Sensor model, per foot (facts read off the shared Moticon recordings):
 - Total force = m (g + vertical root acceleration), shared between the feet in contact.
 - IMU frame: x forward along the insole, z up out of the sole, y to the left on the right
   insole. The left insole reports a mirror image (y to the right: its acceleration y and its
-  angular rate x and z change sign), which is why REFERENCE §1 negates the left local Y before
+  angular rate x and z change sign), which is why docs/authors-model.md §1 negates the left local Y before
   rotating. The insole is pitched toe-down by the shoe's heel drop, so x reads about -0.2 g at rest.
 - Sampling: acceleration and angular rate are instantaneous samples at the device rate (central
   differences of the IMU's motion), as a real IMU's are.
@@ -70,7 +70,7 @@ class SyntheticClip:
 
     fps: int  # 30, the model rate of joints / poses66 / insole
     joints: np.ndarray  # [F, 22, 3] global joint positions, m, Y up
-    poses66: np.ndarray  # [F, 66] REFERENCE §1 pose vectors (root displacement + 21 relative joints)
+    poses66: np.ndarray  # [F, 66] docs/authors-model.md §1 pose vectors (root displacement + 21 relative joints)
     insole: np.ndarray  # [F, 50] model input: world-frame, gravity-removed acceleration
     insole_imu_frame: np.ndarray  # [F, 50] as the device reports (IMU-frame acceleration, 1 g up)
     joints_100: np.ndarray  # [N, 22, 3]
@@ -106,7 +106,7 @@ class SyntheticClip:
 
 
 def world_acc_from_imu(acc_imu: np.ndarray, rot: np.ndarray, side: str) -> np.ndarray:
-    """REFERENCE §1 recipe: [..., 3] IMU-frame g -> world frame, gravity removed (g).
+    """docs/authors-model.md §1 recipe: [..., 3] IMU-frame g -> world frame, gravity removed (g).
 
     rot [..., 3, 3] maps IMU axes to world; the left insole's Y is negated before rotating.
     """
@@ -114,14 +114,6 @@ def world_acc_from_imu(acc_imu: np.ndarray, rot: np.ndarray, side: str) -> np.nd
     out = np.einsum("...ij,...j->...i", rot, a)
     out[..., 1] -= 1.0
     return out
-
-
-def body_rate_from_imu(gyro_imu: np.ndarray, side: str) -> np.ndarray:
-    """[..., 3] reported angular rate -> rate in the right-handed IMU frame of `rot`.
-
-    An angular rate is an axial vector: mirroring the left insole's Y axis flips its x and z.
-    """
-    return gyro_imu * -_MIRROR if side == "L" else gyro_imu
 
 
 def so3_log(rot: np.ndarray) -> np.ndarray:

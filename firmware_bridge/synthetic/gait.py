@@ -1,4 +1,4 @@
-"""Procedural locomotion on the 22-joint Step2Motion skeleton (REFERENCE §1), numpy only.
+"""Procedural locomotion on the 22-joint Step2Motion skeleton (docs/authors-model.md §1), numpy only.
 
 A clip is built in three passes on one fine time grid (300 Hz, so that the 100 Hz device rate
 and the 30 Hz model rate are both exact decimations):
