@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from s2m_embedded import blas
-from s2m_embedded.cmd_bench import AUTHORS_CONFIG, random_bundle
 from s2m_embedded.model import _attend, _gelu, _standardize_folded, load_model
+from s2m_embedded.random_bundle import AUTHORS_CONFIG, random_bundle
 
 
 def best_ms(f, n: int = 100) -> float:

@@ -1,10 +1,8 @@
-"""Insole input: bytes from serial, I2C or recorded files -> samples -> 30 Hz feature frames.
+"""Insole input: bytes from serial, I2C, the network or recorded files -> samples -> 30 Hz frames.
 
-The serial source needs pyserial; it is imported on first use of its names, so the rest of the
-package (and everything that reads recordings) works without it.
+Optional drivers are imported where they are used: pyserial when a serial port is opened,
+smbus2 when an I2C bus is, so reading recordings needs neither.
 """
-from typing import Any
-
 from .diy_insole import Calibration, DiyInsole
 from .errors import BridgeError
 from .features import FEATURES
@@ -12,22 +10,13 @@ from .imu_frame import AttitudeConfig, InsoleAttitude, WorldFrameStream, samples
 from .opengo import Recording, read_opengo
 from .resample import Flag, Frame, FrameAssembler, Gap, Resampled, resample_samples
 from .samples import Sample
+from .serial_source import SerialGap, SerialSource
 from .sources import SampleSource, SourceStats, open_source
-
-_SERIAL_NAMES = ("SerialGap", "SerialSource")
 
 __all__ = [
     "BridgeError", "FEATURES", "Sample",
     "read_opengo", "Recording",
     "FrameAssembler", "Frame", "Flag", "Gap", "Resampled", "resample_samples",
     "WorldFrameStream", "InsoleAttitude", "AttitudeConfig", "samples_to_world", "to_world_frame",
-    "DiyInsole", "Calibration", "SampleSource", "SourceStats", "open_source", *_SERIAL_NAMES,
+    "DiyInsole", "Calibration", "SampleSource", "SourceStats", "open_source", "SerialGap", "SerialSource",
 ]
-
-
-def __getattr__(name: str) -> Any:
-    if name in _SERIAL_NAMES:
-        from . import serial_source
-
-        return getattr(serial_source, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -27,9 +27,7 @@ import collections
 import threading
 import time
 from dataclasses import dataclass, fields
-from typing import Callable, Deque, Dict, Iterator, List, Optional, Sequence, Tuple
-
-import serial
+from typing import Any, Callable, Deque, Dict, Iterator, List, Optional, Sequence, Tuple
 
 from .errors import BridgeError
 from .features import SIDES
@@ -46,6 +44,13 @@ READ_TIMEOUT_S = 0.05  # how long a read waits for a first byte: the stop/close 
 SOCKET_READ_CHUNK = 4096
 DEFAULT_QUEUE = 20_000  # samples buffered for a slow consumer (100 s of two insoles)
 MERGE_WAIT_S = 0.25  # two ports: how long one side's samples wait for the other side's
+
+
+def _pyserial() -> Any:
+    """pyserial, imported when a port is opened: the clock and sequence rules here need none."""
+    import serial
+
+    return serial
 
 
 @dataclass(frozen=True)
@@ -141,7 +146,7 @@ class _Port:
         self.sides = tuple(sides)
         self.decoder = Decoder()
         self.clock = ClockMapper(source.clock, source._now_us)
-        self.serial: Optional[serial.SerialBase] = None
+        self.serial: Optional[Any] = None  # a pyserial SerialBase while open
         self.was_open = False  # opened at least once: a later open is a reconnect
         self.last_error = ""
         self.lock = threading.Lock()  # guards `serial` between the reader and `write`
@@ -150,8 +155,8 @@ class _Port:
 
     def open(self) -> bool:
         try:
-            port = serial.serial_for_url(self.url, baudrate=self.source.baudrate, timeout=READ_TIMEOUT_S)
-        except (serial.SerialException, OSError, ValueError) as e:
+            port = _pyserial().serial_for_url(self.url, baudrate=self.source.baudrate, timeout=READ_TIMEOUT_S)
+        except (_pyserial().SerialException, OSError, ValueError) as e:
             self.last_error = str(e)
             return False
         with self.lock:
@@ -167,7 +172,7 @@ class _Port:
         if port is not None:
             try:
                 port.close()
-            except (serial.SerialException, OSError):
+            except (_pyserial().SerialException, OSError):
                 pass
 
     def _run(self) -> None:
@@ -325,7 +330,7 @@ class SerialSource:
                 raise BridgeError(f"serial port {port.url} is not open (device absent?): try again later")
             try:
                 return int(port.serial.write(data) or 0)
-            except (serial.SerialException, OSError) as e:
+            except (_pyserial().SerialException, OSError) as e:
                 raise BridgeError(f"writing to serial port {port.url} failed: {e}") from e
 
     def stats(self) -> SourceStats:
