@@ -1,4 +1,4 @@
-"""Step2Motion's three networks in float32 NumPy (REFERENCE §3), loaded from an `.s2m.npz` bundle.
+"""Step2Motion's three networks in float32 NumPy (docs/authors-model.md §3), loaded from an `.s2m.npz` bundle.
 
 Parameters are kept under the authors' checkpoint names (`model_prior/decoder_layers.0.linear1.weight`
 ...). At load time each network is *prepared* once: weights transposed to [in, out], LayerNorm

@@ -1,4 +1,4 @@
-"""Whole-sequence reconstruction: insole frames [F, 50] -> poses [F, 22, 3] (REFERENCE §5).
+"""Whole-sequence reconstruction: insole frames [F, 50] -> poses [F, 22, 3] (docs/authors-model.md §5).
 
 Windows of W frames overlap by half = W/2. Window i's first half is inpainted, at every noise
 level t, with window i-1's second half at that same level; the first window contributes all W
@@ -254,7 +254,7 @@ def _slice(m: Motion, a: int, b: int) -> Motion:
 def _check_insole(insole_raw: np.ndarray, where: str = "insole") -> np.ndarray:
     a = np.asarray(insole_raw, F32)
     if a.ndim != 2 or a.shape[1] != 50:
-        raise S2MError(f"{where} has shape {a.shape}, [F, 50] feature frames expected (REFERENCE §1)")
+        raise S2MError(f"{where} has shape {a.shape}, [F, 50] feature frames expected (docs/authors-model.md §1)")
     bad = ~np.isfinite(a)
     if bad.any():
         f, c = np.argwhere(bad)[0]
