@@ -68,6 +68,7 @@ class ContactParams:
     heel_share_off: float = 0.4  # ... until its share falls below this (push-off: the toe pivots)
     ease_frames: int = 4  # lock weights ramp over this many frames
     bias_decay: float = 0.85  # per frame, the correction velocity kept once no foot is locked
+    max_foot_step: float = 0.08  # m per frame: the most a locked ankle moves
     max_correction: float = 0.015  # m per frame: the most the root's step may differ from the model's
     root_follow: float = 1.0  # per frame, the share of the way the root goes to where the feet want it
     root_hold: float = 0.2  # per frame, the share of the way the root goes back to the model's path
@@ -203,6 +204,7 @@ class _Foot:
     flat_length: float = 0.0  # the foot's length when its ball came down (a flat foot is rigid)
     pin: List[float] = field(default_factory=lambda: [0.0, 0.0])  # where the ankle stands (x, z)
     locked: bool = False  # the foot has a lock weight (its stance has begun)
+    shown: Optional[List[float]] = None  # where the ankle was put in the last frame (world)
 
 
 def _ease(x: float) -> float:
@@ -302,7 +304,7 @@ class ContactStage:
         ball_anchor = np.zeros((n, 2, 3))
         r, bias, prev_model = self._root, self._bias, self._model_root
         decay, trust, limit, follow = p.bias_decay, p.root_trust, p.max_correction, p.root_follow
-        hold = p.root_hold
+        hold, step_limit = p.root_hold, p.max_foot_step
         feet = self._feet
         for f in range(n):
             m = mroot[f]
@@ -393,11 +395,28 @@ class ContactStage:
                 c = limit / dev
                 new_root = [r[0] + v[0] + c * dx, r[1] + v[1] + c * dy, r[2] + v[2] + c * dz]
             for k in range(2):
-                lock[f, k] = weights[k]
-                if weights[k] > 0.0:
-                    ankle_target[f, k] = targets[k]
-                    toe_w[f, k] = ease[feet[k].ramp_toe]
-                    ball_anchor[f, k] = feet[k].ball_anchor
+                ft = feet[k]
+                a = ankles[k][f]
+                here = [new_root[0] + a[0], new_root[1] + a[1], new_root[2] + a[2]]
+                w = weights[k]
+                lock[f, k] = w
+                if w > 0.0:
+                    tgt = targets[k]
+                    want = [here[i] + w * (tgt[i] - here[i]) for i in range(3)]
+                    # A locked foot never jumps: a window seam that throws the model's foot across the
+                    # floor as it lands is followed at most max_foot_step a frame.
+                    if ft.shown is not None:
+                        d = [want[i] - ft.shown[i] for i in range(3)]
+                        dist = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+                        if dist > step_limit:
+                            want = [ft.shown[i] + d[i] * (step_limit / dist) for i in range(3)]
+                            tgt = [here[i] + (want[i] - here[i]) / w for i in range(3)]
+                    ankle_target[f, k] = tgt
+                    toe_w[f, k] = ease[ft.ramp_toe]
+                    ball_anchor[f, k] = ft.ball_anchor
+                    ft.shown = want
+                else:
+                    ft.shown = here
             if weights[0] > 0.0 or weights[1] > 0.0:
                 bias = [new_root[i] - r[i] - v[i] for i in range(3)]
             else:

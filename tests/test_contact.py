@@ -277,3 +277,21 @@ def test_toes_never_go_through_the_floor():
     out = contact.apply_contact(raw, clip.insole)
     assert out.global_joints[:, [3, 4, 7, 8], 1].min() > 0.0
     assert contact.bone_length_error(raw.global_joints, out.global_joints) < 1e-5
+
+
+def test_a_model_jump_at_landing_is_not_passed_on():
+    """The model throws the left foot 20 cm forward for the rest of a window just as it lands (a
+    window seam): the locked foot follows at most max_foot_step a frame, never in one jump."""
+    clip = synthetic.make_clip(6.0, 13, segments=[("walk", 6.0)])
+    j = clip.joints.astype(np.float64).copy()
+    stance = contact.stance_mask(clip.insole)[:, 0]
+    land = int(np.nonzero(stance[1:] & ~stance[:-1])[0][1]) + 1  # the second left landing
+    j[land:land + 50, [2, 3, 4], 2] += 0.2  # knee, ankle and toe, as a seam leaves them
+    raw = _motion(j)
+    out = contact.apply_contact(raw, clip.insole)
+    params = contact.ContactParams()
+    step = np.linalg.norm(np.diff(out.global_joints[:, 3].astype(np.float64), axis=0), axis=1)
+    raw_step = np.linalg.norm(np.diff(raw.global_joints[:, 3].astype(np.float64), axis=0), axis=1)
+    near = slice(land - 1, land + 8)
+    assert raw_step[near].max() > 0.15
+    assert step[near].max() <= params.max_foot_step + 1e-4, step[near]
