@@ -122,9 +122,15 @@ def source_kind(spec: str) -> str:
 
 # ---- the registry ---------------------------------------------------------------------------------
 
+def _no_columns(target: str, options: SourceOptions) -> None:
+    if options.columns:
+        raise BridgeError(f"--columns applies to a udp:// or tcp:// source only, not {target}")
+
+
 def _check_serial(target: str, options: SourceOptions) -> None:
     import os
 
+    _no_columns(target, options)
     for url in (target, options.right):
         if url is None or "://" in url or options.wait:
             continue
@@ -149,7 +155,16 @@ def _open_i2c(target: str, options: SourceOptions) -> SampleSource:
 def _check_i2c(target: str, options: SourceOptions) -> None:
     from .i2c_source import parse_i2c_spec
 
+    _no_columns(target, options)
     parse_i2c_spec(target, must_exist=not options.wait)
+
+
+def _check_net(target: str, options: SourceOptions) -> None:
+    from .net_source import ColumnMap, parse_url
+
+    parse_url(target)
+    if options.columns:
+        ColumnMap.load(options.columns)
 
 
 def _open_net(target: str, options: SourceOptions) -> SampleSource:
@@ -165,5 +180,5 @@ register("serial", _SERIAL)
 for _scheme in ("socket", "rfc2217", "loop", "spy", "alt", "hwgrep", "cp2110"):
     register(_scheme, _PYSERIAL_URL)
 register("i2c", SourceKind(_open_i2c, _check_i2c, "i2c:/dev/i2c-1,/dev/i2c-3 (left, right)"))
-register("udp", SourceKind(_open_net, None, "udp://0.0.0.0:8888", whole_spec=True))
-register("tcp", SourceKind(_open_net, None, "tcp://0.0.0.0:8888", whole_spec=True))
+register("udp", SourceKind(_open_net, _check_net, "udp://0.0.0.0:8888", whole_spec=True))
+register("tcp", SourceKind(_open_net, _check_net, "tcp://0.0.0.0:8888", whole_spec=True))

@@ -246,6 +246,10 @@ def _summary(printer: Printer, signalled: List[str], reader: InputThread, source
     printer(f"stopped ({why}) after {wall_s:.1f} s: {counters.samples} samples, {counters.frames} frames, "
             f"{publisher.published} poses ({publisher.published / FPS:.1f} s), {counters.windows} windows, "
             f"steps {steps}, drops {stats.drops + stats.overflows}, refused {counters.refused}")
+    note = stats.note() if hasattr(stats, "note") else ""  # a network source's bad-input and pace counts
+    if note:
+        where = source.ports[0] if getattr(source, "ports", None) else "input"
+        printer(f"{where}: {note}" + (" (no bad input reached the model)" if "bad input" in note else ""))
     if counters.unreconstructed:
         printer(f"stopping while behind: the last {counters.unreconstructed} frames were not reconstructed "
                 "(they are in the --record file, if any)")

@@ -107,6 +107,8 @@ class StatusThread(threading.Thread):
         margin = f"{100 * self.margin:+.0f}%" if math.isfinite(self.margin) else "n/a"
         latency = (f"{np.mean(latencies):.2f} s (max {max(latencies):.2f})" if latencies else "n/a")
         stalled = " · NO INPUT" if samples == last[0] else ""
+        note = stats.note() if hasattr(stats, "note") else ""  # a network source's bad-input and pace counts
+        stalled += f" · {note}" if note else ""
         return (f"in {rate:.0f} Hz ({sides}) · {(frames - last[2]) / dt:.1f} frames/s · "
                 f"drops {stats.drops + stats.overflows} total · {(windows - last[3]) / dt:.1f} windows/s · "
                 f"latency {latency} · margin {margin} · steps {steps} · poses {poses}{stalled}")
