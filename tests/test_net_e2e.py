@@ -16,6 +16,7 @@ import numpy as np
 from conftest import REPO
 
 from firmware_bridge.net_source import DEFAULT_MAP
+from s2m_embedded.inputs import load_input
 
 FAST = "opengo_walk_fast.txt"
 CLI = [sys.executable, "-m", "s2m_embedded.cli"]
@@ -98,7 +99,7 @@ def test_udp_stream_to_ring_and_tail_gives_the_replayed_frames(recordings_dir: P
                              str(replay_npz)], capture_output=True, text=True, timeout=120, cwd=REPO)
     assert replay.returncode == 0, replay.stderr
     with np.load(replay_npz) as r, np.load(live) as lv:
-        assert len(r["t"]) == 284  # (10.06 - 0.60) s x 30 + 1: the export's duration at 30 Hz
+        assert len(r["t"]) == len(load_input(recordings_dir / FAST).frames) >= 284  # every frame of the export
         np.testing.assert_array_equal(lv["insole"], r["insole"])  # the same model frames
         np.testing.assert_array_equal(lv["t"], r["t"])
         np.testing.assert_array_equal(lv["global_joints"], r["global_joints"])  # and the same poses

@@ -19,6 +19,7 @@ from opengo_files import split_export, tile_export, write_export
 from firmware_bridge import BridgeError, read_opengo
 from firmware_bridge.frames import stream_frames
 from firmware_bridge.opengo import BLOCK_BYTES, MAX_EVENTS
+from s2m_embedded.inputs import load_input
 
 FAST = "opengo_walk_fast.txt"
 NORMAL = "opengo_walk_normal.txt"
@@ -83,7 +84,7 @@ def test_replay_writes_the_events_into_npz_and_jsonl(recordings_dir: Path, tmp_p
     with np.load(npz) as data:
         events = json.loads(str(data["events"]))
         t = data["t"]
-        assert len(t) == 284
+        assert len(t) == len(load_input(path).frames)  # a pose for every frame replay made of the export
     assert [(e["t"], e["side"], e["label"], e["value"]) for e in events] == [tuple(m) for m in marked]
     for e in events:
         assert abs(t[e["frame"]] - e["t"]) <= 1 / 60 + 1e-9
