@@ -468,7 +468,7 @@ def _depth_first(kids: Sequence[Sequence[int]], j: int = 0) -> List[int]:
 
 
 def motion_table(joints: np.ndarray, skeleton: Skeleton, rotation_order: str = "auto", on_floor: bool = True,
-                 floor_window_frames: Optional[int] = None) -> np.ndarray:
+                 floor_window_frames: Optional[int] = None, floor_median: bool = False) -> np.ndarray:
     """[F, 3 + 22 * 3] the MOTION rows write_bvh writes: root position (metres), then each joint's Euler
     angles (degrees) in depth-first (= index) order and that joint's rotation order."""
     joints = _validated_joints(joints)
@@ -477,7 +477,7 @@ def motion_table(joints: np.ndarray, skeleton: Skeleton, rotation_order: str = "
     root = joints[:, 0].copy()                                  # [F, 3]
     if on_floor:
         posed = skeleton_positions(skeleton, local, root)       # [F, 22, 3] with the template's bones
-        root[:, 1] -= floor_offsets(skeleton, posed, floor_window_frames)
+        root[:, 1] -= floor_offsets(skeleton, posed, floor_window_frames, median=floor_median)
     columns = [root]
     for j in _depth_first(children_of(PARENTS)):
         # unwrap along time: equal rotations, but no 359 -> 0 jumps for animation tools to interpolate
@@ -492,7 +492,7 @@ def _write_atomically(path: Path, write: Callable[[TextIO], None]) -> None:
 
 def write_bvh(path: PathLike, joints: np.ndarray, fps: float = 30.0,
               skeleton: Union[Skeleton, PathLike, None] = None, *, rotation_order: str = "auto",
-              on_floor: bool = True, floor_window_s: Optional[float] = None) -> None:
+              on_floor: bool = True, floor_window_s: Optional[float] = None, floor_median: bool = False) -> None:
     """Write joint positions [F, 22, 3] (world, metres, Y up) as a BVH file on a skeleton template.
 
     skeleton: None (the UnderPressure S1 skeleton), a Skeleton, or the path of a BVH file to take the
@@ -500,7 +500,9 @@ def write_bvh(path: PathLike, joints: np.ndarray, fps: float = 30.0,
     fitted to the observed bone directions (skeleton.fit_rotations); the root follows joint 0.
     on_floor: shift the root vertically so the feet stand on y = 0, once for the whole clip, or with
     floor_window_s set, following the lowest foot within a sliding window of that many seconds (for long
-    sessions whose root height drifts).
+    sessions whose root height drifts). floor_median: the floor under the median pose's lowest foot
+    rather than under the lowest foot of the clip (skeleton.floor_offsets), as the commands' other
+    outputs place it (floor.py).
     """
     if not (np.isfinite(fps) and fps > 0):
         raise S2MError(f"fps must be a positive number, got {fps}")
@@ -509,7 +511,7 @@ def write_bvh(path: PathLike, joints: np.ndarray, fps: float = 30.0,
     template = _resolve_skeleton(skeleton)
     orders = _resolve_orders(rotation_order)
     window = None if floor_window_s is None else max(1, int(round(floor_window_s * fps)))
-    table = motion_table(joints, template, rotation_order, on_floor, window)
+    table = motion_table(joints, template, rotation_order, on_floor, window, floor_median)
 
     def write(out: TextIO) -> None:
         _write_hierarchy(out, template, orders)

@@ -35,6 +35,7 @@ from .cli_args import (
 from .cmd_gait import distance_line
 from .contact import consistency, format_consistency
 from .errors import S2MError
+from .floor import FloorPlacement
 from .inputs import ReplayInput, load_input
 from .metrics import compute_metrics, format_metrics
 from .model import Model, load_model
@@ -140,11 +141,13 @@ def run(args: argparse.Namespace) -> int:
     sinks: List[PoseSink] = ([ring] if ring is not None else []) + [files]
 
     t0 = time.monotonic()
+    floor = FloorPlacement()  # every output in the world frame of floor.py
 
     def on_poses(part: Motion, done: int) -> None:
+        placed = floor.place(part)
         span = slice(part.start, part.start + len(part))
         for sink in sinks:
-            sink.write(part, frames.t_s[span], frames.flags[span], frames.features[span])
+            sink.write(placed, frames.t_s[span], frames.flags[span], frames.features[span])
         progress.update(done)
 
     raw_parts: List[Motion] = []
@@ -160,6 +163,7 @@ def run(args: argparse.Namespace) -> int:
     if ring is not None:
         ring.close()
     wall = time.monotonic() - t0
+    motion = floor.place(motion)  # the offset the first window fixed
     steps = int(motion.info["steps"])
     metrics = compute_metrics(motion.global_joints, data.truth, FPS) if data.truth is not None else None
     files.config = _config(args, model, model_file, data, steps)

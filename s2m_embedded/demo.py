@@ -25,6 +25,7 @@ from .atomic import atomic_file
 from .bvh import write_bvh
 from .contact import apply_contact, consistency
 from .errors import S2MError
+from .floor import FloorPlacement
 from .metrics import compute_metrics, mpjpe, mpjpe_legs
 from .model import Model, load_model
 from .outputs import npz_arrays
@@ -129,7 +130,8 @@ def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: Optional[int
         raise S2MError(f"--steps {steps}: use 1..{model.diffusion_steps} respaced steps "
                        f"({model.diffusion_steps} is the authors' full chain)")
     started = time.perf_counter()
-    motion = reconstruct(model, clip.insole, steps=steps, sampler=sampler, seed=seed)
+    # the outputs' frame (floor.py), the frame the synthetic ground truth is in
+    motion = FloorPlacement().place(reconstruct(model, clip.insole, steps=steps, sampler=sampler, seed=seed))
     took = time.perf_counter() - started
     truth = clip.joints
     base = mean_pose_baseline(model, truth)
@@ -159,7 +161,7 @@ def write_files(result: DemoResult, out_dir: PathLike, model: Model) -> List[Pat
     out.mkdir(exist_ok=True)
     motion, clip = result.motion, result.clip
     paths = [out / name for name in FILES]
-    write_bvh(paths[0], motion.global_joints, fps=motion.fps)
+    write_bvh(paths[0], motion.global_joints, fps=motion.fps, floor_median=True)
     write_bvh(paths[1], clip.joints, fps=clip.fps)
     config = {"model": str(model.path), "source": "s2m demo (synthetic, held out)", **motion.info}
     arrays = npz_arrays(motion, config=config, insole=clip.insole, metrics=result.metrics)

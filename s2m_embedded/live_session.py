@@ -25,6 +25,7 @@ from firmware_bridge.sources import SampleSource
 
 from .contact import ContactStage
 from .errors import S2MError
+from .floor import FloorPlacement
 from .live import AdaptiveReconstructor, StepGovernor
 from .outputs import FLAG_STEPS_CHANGED, contact_flags
 from .sequence import FPS, Motion
@@ -115,7 +116,8 @@ class InputThread(threading.Thread):
 
 
 class Publisher:
-    """Poses -> (contact stage ->) every sink, with the frames' times, flags and insole features."""
+    """Poses -> (contact stage ->) every sink, with the frames' times, flags and insole features, in
+    the outputs' world frame (floor.py: the first window fixes the floor, as `s2m replay` does)."""
 
     def __init__(self, sinks: Sequence[PoseSink], counters: Counters, contact: bool = False) -> None:
         self.sinks, self.counters = list(sinks), counters
@@ -124,6 +126,7 @@ class Publisher:
         self.pending: Deque[Tuple[ModelFrame, float]] = collections.deque()  # pushed, not yet published
         self.published = 0
         self.seams: set = set()
+        self.floor = FloorPlacement()
         self._last_flush = time.monotonic()
 
     def publish(self, motion: Motion) -> None:
@@ -142,6 +145,7 @@ class Publisher:
         if self.stage is not None:
             motion = self.stage.process(motion, insole)
             flags |= contact_flags(motion)
+        motion = self.floor.place(motion)  # after the contact stage, which puts planted feet near 0 itself
         for sink in self.sinks:
             sink.write(motion, t, flags, insole)
         now = time.monotonic()

@@ -5,6 +5,9 @@ target and renames it over the target (atomic on POSIX). The streaming writer of
 to `OUT.partial` files while the session runs and renames/converts them on `close()`: a session that
 is killed leaves `*.partial` files, never a truncated `OUT`.
 
+The commands hand these writers poses in the outputs' world frame (floor.py: floor at y = 0, Y up,
+metres, x = z = 0 where the root starts); the writers keep the coordinates they are given.
+
 - `.npz` (numpy, no pickles): `global_joints` [F, 22, 3], `root` [F, 3], `relative_joints` [F, 21, 3]
   (metres, Y up, world orientation), `poses_normalized` [F, 66] (model units), `insole` [F, 50]
   (the model's input frames, world-frame acceleration) when known, `flags` [F] uint32, `t` [F] float64
@@ -15,7 +18,8 @@ is killed leaves `*.partial` files, never a truncated `OUT`.
 - `.jsonl`: one pose a line, {"frame": i, "t": s, "flags": f, "root": [x, y, z], "joints": [[x, y, z] x 22]}
   (metres, 6 decimals), the same fields as `s2m tail` prints (with "frame" for "seq"); the frame
   nearest a marked event also has "events": [{"t", "side", "label", "value"}].
-- `.bvh`: `bvh.write_bvh` on the UnderPressure skeleton or `--skeleton`, feet on the floor.
+- `.bvh`: `bvh.write_bvh` on the UnderPressure skeleton or `--skeleton`, feet on the floor (its bones
+  are the template's, so the root is set again for them: the median pose's lowest foot on y = 0).
 
 Pose flags (`flags`, also the ring records' flags): bit 0 an insole frame was interpolated across
 lost samples, bit 1 an insole was silent and its last features were held (firmware_bridge.frames),
@@ -236,7 +240,7 @@ def write_outputs(paths: Sequence[Union[str, Path]], motion: Motion, *, config: 
             elif kind == "jsonl":
                 write_jsonl(path, motion, flags=flags, t=t, events=events)
             else:
-                write_bvh(path, motion.global_joints, fps=motion.fps, skeleton=skeleton)
+                write_bvh(path, motion.global_joints, fps=motion.fps, skeleton=skeleton, floor_median=True)
         except (OSError, S2MError) as e:
             if failed is None:
                 raise
@@ -370,7 +374,7 @@ class StreamingOutputs:
         if output_kind(path) == "npz":
             write_npz(path, motion, config=self.config, insole=rec["insole"], flags=rec["flags"], t=rec["t"])
         else:
-            write_bvh(path, motion.global_joints, fps=self.fps, skeleton=self.skeleton)
+            write_bvh(path, motion.global_joints, fps=self.fps, skeleton=self.skeleton, floor_median=True)
         os.unlink(spool)
 
 

@@ -729,9 +729,17 @@ def _add_gap(gaps: List[Tuple[int, int]], first: int, count: int) -> None:
 
 def _open(name: str, wait: float) -> _Segment:
     deadline = time.monotonic() + wait
+    sizing_deadline = time.monotonic() + max(wait, 0.5)
     while True:
         try:
-            return _Segment(name)
+            segment = _Segment(name)
+            # A writer creating the segment sizes it just after creating it: a reader that opens it
+            # in between sees 0 bytes. Wait for the size as for the name (then _check_header refuses).
+            if segment.size < HEADER_SIZE and time.monotonic() < sizing_deadline:
+                segment.close()
+                time.sleep(0.01)
+                continue
+            return segment
         except FileNotFoundError:
             if time.monotonic() >= deadline:
                 raise S2MError(

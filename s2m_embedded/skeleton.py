@@ -261,7 +261,7 @@ def fit_rotations(skeleton: Skeleton, joints: np.ndarray) -> np.ndarray:
 
 
 def floor_offsets(skeleton: Skeleton, positions: np.ndarray,
-                  window_frames: Optional[int] = None) -> np.ndarray:
+                  window_frames: Optional[int] = None, median: bool = False) -> np.ndarray:
     """[F] height of the floor under positions [F, 22, 3] (template bone lengths).
 
     A foot touches the floor when an ankle or toe joint is as high above it as in the template's rest pose
@@ -269,12 +269,16 @@ def floor_offsets(skeleton: Skeleton, positions: np.ndarray,
     window_frames None: one floor for the whole clip (the lowest sole over the clip), which keeps real
     vertical motion (jumps, stairs). Otherwise the floor follows the lowest sole within +-window/2 frames,
     smoothed over the same span; it never rises above a sole, so feet never sink through it, and it
-    absorbs a slow vertical drift of the reconstructed root.
+    absorbs a slow vertical drift of the reconstructed root. median (one floor for the clip only): the
+    median over the clip of each pose's lowest sole instead of the lowest one, the rule of the commands'
+    world frame (floor.py), under which a standing pose's jitter straddles the floor.
     """
     rest_height = rest_positions(skeleton)[list(FOOT_JOINTS), 1]
     clearance = rest_height - min(0.0, float(rest_height.min()))          # [4]
     sole = np.min(positions[:, list(FOOT_JOINTS), 1] - clearance, axis=1)  # [F]
     frames = len(sole)
+    if median:
+        return np.full(frames, np.median(sole))
     if window_frames is None or window_frames >= 2 * frames:
         return np.full(frames, sole.min())
     half = max(1, int(window_frames) // 2)
