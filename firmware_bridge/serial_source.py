@@ -42,6 +42,29 @@ RESET_BACKSTEP_US = 1_000_000  # a clock going back more than this is a rebooted
 DEFAULT_BAUDRATE = 460_800  # 2 insoles x 100 Hz x 119 bytes x 10 bits = 238 kbit/s
 READ_TIMEOUT_S = 0.05  # how long a read waits for a first byte: the stop/close latency
 SOCKET_READ_CHUNK = 4096
+CONNECT_TIMEOUT_S = 1.5  # socket:// connect: an unreachable host is reported within 2 s, then retried
+
+
+def _bounded_connects() -> None:
+    """pyserial's socket:// handler waits POLL_TIMEOUT (5 s) for a connection; bound it, so that an
+    unreachable host is reported and retried as quickly as a refused one."""
+    try:
+        from serial.urlhandler import protocol_socket
+    except ImportError:  # pragma: no cover - a pyserial without the socket handler
+        return
+    protocol_socket.POLL_TIMEOUT = min(getattr(protocol_socket, "POLL_TIMEOUT", CONNECT_TIMEOUT_S),
+                                       CONNECT_TIMEOUT_S)
+
+
+def probe(url: str, baudrate: int = 460_800) -> Optional[str]:
+    """Open and close `url` once: None when it opens, else why not (for a check before a session)."""
+    _bounded_connects()
+    serial = _pyserial()
+    try:
+        serial.serial_for_url(url, baudrate=baudrate, timeout=READ_TIMEOUT_S).close()
+    except (serial.SerialException, OSError, ValueError) as e:
+        return str(e)
+    return None
 DEFAULT_QUEUE = 20_000  # samples buffered for a slow consumer (100 s of two insoles)
 MERGE_WAIT_S = 0.25  # two ports: how long one side's samples wait for the other side's
 
@@ -154,6 +177,8 @@ class _Port:
         self._chunked = url.startswith(("socket://", "rfc2217://"))  # in_waiting only says "some"
 
     def open(self) -> bool:
+        if self.url.startswith("socket://"):
+            _bounded_connects()
         try:
             port = _pyserial().serial_for_url(self.url, baudrate=self.source.baudrate, timeout=READ_TIMEOUT_S)
         except (_pyserial().SerialException, OSError, ValueError) as e:
@@ -351,6 +376,10 @@ class SerialSource:
     @property
     def ports(self) -> List[str]:
         return [p.url for p in self._ports]
+
+    def port_problems(self) -> List[Tuple[str, str]]:
+        """(url, why it does not open) for each port that is not open now (retried with backoff)."""
+        return [(p.url, p.last_error or "not open") for p in self._ports if p.serial is None]
 
     def close(self) -> None:
         """Stop the reader threads and close the ports; buffered samples can still be read."""

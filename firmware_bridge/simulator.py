@@ -16,7 +16,10 @@ The device behaves like a real one: its clock runs whether or not anyone listens
 produced while no host holds the port open (or while unplugged) are lost. The one exception is
 the start: replay begins when a host first opens the port, so a replay can be compared with
 the file it came from. Writes wait for a slow host (a pty has a small buffer) rather than
-losing data; only the faults lose data.
+losing data; only the faults lose data. A host that had the port and has closed it for 5 s (the
+port plugged all that time: long enough for a host to reconnect) ends the replay: a simulation
+does not run on alone once its reader is gone. The summary (frames sent, lost, dropped by faults)
+ends on stderr however it stops: the recording's end, the host gone, Ctrl-C or SIGTERM.
 
 Fault SPEC, comma separated (probabilities per frame unless said otherwise):
     drop=P        frame not sent                       dup=P        frame sent twice
@@ -50,6 +53,8 @@ from .samples import Sample
 HOST_SETTLE_S = 0.05  # after a host opens the port: pyserial flushes its input right after open()
 WRITE_STALL_S = 2.0  # a host that reads nothing for this long loses the frame
 DRAIN_TIMEOUT_S = 5.0  # at the end, wait this long for the host to read what was sent
+SYNTHETIC_STAND_S = 1.5  # --synthetic: standing still first, longer than the host's IMU calibration
+HOST_GONE_S = 5.0  # a host that had the port and left it for this long (port plugged) ends the replay
 
 
 @dataclass(frozen=True)
@@ -166,6 +171,8 @@ class PtyPort:
         self.master: Optional[int] = None
         self.path = ""
         self.host_since: Optional[float] = None  # when the current host was first seen
+        self.had_host = False  # a host has held this pty open
+        self.absent_since: Optional[float] = None  # since when a host that had it is gone
         self._poll = select.poll()
 
     def plug(self) -> None:
@@ -179,6 +186,8 @@ class PtyPort:
         self._poll = select.poll()
         self._poll.register(master, select.POLLOUT | select.POLLHUP)
         self.host_since = None
+        self.had_host = False
+        self.absent_since = None
         if self.link:
             tmp = f"{self.link}.tmp{os.getpid()}"
             if os.path.lexists(tmp):
@@ -200,13 +209,23 @@ class PtyPort:
         if self.master is None:
             return False
         events = dict(self._poll.poll(0)).get(self.master, 0)
+        now = time.monotonic()
         if events & select.POLLHUP:
             self.host_since = None
+            if self.had_host and self.absent_since is None:
+                self.absent_since = now
             return False
-        now = time.monotonic()
+        self.absent_since = None
         if self.host_since is None:
             self.host_since = now
-        return now - self.host_since >= HOST_SETTLE_S
+        ready = now - self.host_since >= HOST_SETTLE_S
+        self.had_host = self.had_host or ready
+        return ready
+
+    def host_gone(self) -> bool:
+        """The host that had this port closed it HOST_GONE_S ago and no host came back since."""
+        self.host_ready()
+        return self.absent_since is not None and time.monotonic() - self.absent_since >= HOST_GONE_S
 
     def send(self, data: bytes) -> bool:
         """Write all of `data` unless the host leaves or stalls; False when it was (partly) lost."""
@@ -285,7 +304,11 @@ def load_samples(recording: Optional[str], synthetic_s: Optional[float], seed: i
 
         if not synthetic_s > 0:
             raise BridgeError(f"--synthetic: duration must be > 0 seconds, got {synthetic_s}")
-        return SampleFeed.of_list(list(synthetic.make_clip(duration_s=synthetic_s, seed=seed).samples()))
+        # Like a wearer, the synthetic person stands still first while the host calibrates the
+        # insoles' orientation (imu_frame: the first second of each side), then walks.
+        stand_s = min(SYNTHETIC_STAND_S, synthetic_s / 2)
+        clip = synthetic.make_clip(duration_s=synthetic_s, seed=seed, stand_first_s=stand_s)
+        return SampleFeed.of_list(list(clip.samples()))
     if not recording:
         raise BridgeError("simulate: give a RECORDING file (Moticon OpenGo export) or --synthetic SECONDS")
     from .opengo import read_opengo
@@ -346,9 +369,10 @@ def records(samples: Iterable[Tuple[int, Sample]]) -> Iterator[Tuple[int, int, D
 
 
 def send_network(samples: SampleFeed, target: str, speed: float, loop: bool, columns: Optional[object] = None,
-                 unit_us: float = 1e3) -> int:
+                 unit_us: float = 1e3, counters: Optional[Counters] = None) -> int:
     """Send the samples as the network stream (`net_source`): UDP datagrams to HOST:PORT, one
-    record each, at `speed` x real time (0: as fast as possible). Returns the records sent."""
+    record each, at `speed` x real time (0: as fast as possible). Returns the records sent (also
+    counted in `counters.sent` as they go, for a summary after an interrupt)."""
     from .net_source import DEFAULT_MAP
 
     host, port = _host_port(target)
@@ -369,6 +393,8 @@ def send_network(samples: SampleFeed, target: str, speed: float, loop: bool, col
             except OSError as e:
                 raise BridgeError(f"--udp {target}: cannot send ({e.strerror or e})") from None
             sent += 1
+            if counters is not None:
+                counters.sent = sent
     return sent
 
 
@@ -385,13 +411,19 @@ class Counters:
     sent: int = 0
     lost: int = 0  # no host, unplugged, or a stalled host
     faulted: int = 0  # dropped by the drop fault
+    host_gone: bool = False  # the replay ended because its host left
+
+    def summary(self) -> str:
+        return (f"simulate: sent {self.sent} frames, lost {self.lost} (no host, stalls), "
+                f"dropped {self.faulted} (faults)")
 
 
 def replay(samples: Sequence[Sample], ports: Dict[str, PtyPort], speed: float, faults: Faults,
-           seed: int, loop: bool) -> Counters:
-    """Send the samples at `speed` x real time (0: as fast as the host reads)."""
+           seed: int, loop: bool, counters: Optional[Counters] = None) -> Counters:
+    """Send the samples at `speed` x real time (0: as fast as the host reads), counting into
+    `counters` (readable when an interrupt ends the replay), until the end or the host is gone."""
     injector = FaultInjector(faults, seed)
-    counters = Counters()
+    counters = Counters() if counters is None else counters
     unplugs = list(faults.unplugs)
     down_until: Dict[PtyPort, float] = {}  # unplugged port -> recording time it comes back
     first = True
@@ -417,6 +449,9 @@ def replay(samples: Sequence[Sample], ports: Dict[str, PtyPort], speed: float, f
                 port.plug()
                 del down_until[port]
         port = ports[sample.side] if sample.side in ports else ports["*"]
+        if port.master is not None and port.host_gone():
+            counters.host_gone = True
+            break
         if faults.stalled(t_s, sample.side):
             counters.lost += 1
             continue
@@ -472,18 +507,24 @@ def run(args: argparse.Namespace) -> int:
     else:
         ports = {"*": PtyPort(args.link, sys.stdout)}
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    counters = Counters()
+    stopped = ""
     try:
         for port in ports.values():
             port.plug()
-        counters = replay(samples, ports, args.speed, faults, args.seed, args.loop)
-        for port in ports.values():
-            port.drain(DRAIN_TIMEOUT_S)
-        print(f"simulate: sent {counters.sent} frames, lost {counters.lost} (no host, stalls), "
-              f"dropped {counters.faulted} (faults)", file=sys.stderr)
+        try:
+            replay(samples, ports, args.speed, faults, args.seed, args.loop, counters)
+            for port in ports.values():
+                port.drain(DRAIN_TIMEOUT_S)
+        except KeyboardInterrupt:
+            stopped = "interrupted"
     finally:
         for port in ports.values():
             port.unplug()
         signal.signal(signal.SIGTERM, previous)
+    if counters.host_gone:
+        stopped = f"the host closed the port {HOST_GONE_S:g} s ago"
+    print(counters.summary() + (f"; stopped: {stopped}" if stopped else ""), file=sys.stderr, flush=True)
     return 0
 
 
@@ -495,11 +536,15 @@ def _run_network(args: argparse.Namespace, samples: SampleFeed) -> int:
     columns = ColumnMap.load(args.columns) if args.columns else None
     unit_us = {"s": 1e6, "ms": 1e3, "us": 1.0}[args.unit]
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    counters = Counters()
+    stopped = ""
     try:
-        sent = send_network(samples, args.udp, args.speed, args.loop, columns, unit_us)
+        send_network(samples, args.udp, args.speed, args.loop, columns, unit_us, counters)
+    except KeyboardInterrupt:
+        stopped = "; stopped: interrupted"
     finally:
         signal.signal(signal.SIGTERM, previous)
-    print(f"simulate: sent {sent} records to udp://{args.udp}", file=sys.stderr)
+    print(f"simulate: sent {counters.sent} records to udp://{args.udp}{stopped}", file=sys.stderr)
     return 0
 
 

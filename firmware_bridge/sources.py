@@ -132,7 +132,17 @@ def _check_serial(target: str, options: SourceOptions) -> None:
 
     _no_columns(target, options)
     for url in (target, options.right):
-        if url is None or "://" in url or options.wait:
+        if url is None or options.wait:
+            continue
+        if url.startswith("socket://"):  # a network port nothing answers on: refused at once too
+            from .serial_source import probe
+
+            problem = probe(url, options.baudrate)
+            if problem is not None:
+                raise BridgeError(f"serial port {url}: cannot connect ({problem}); start the device or "
+                                  "simulator first, or pass --wait-for-port to wait for it")
+            continue
+        if "://" in url:
             continue
         if not os.path.exists(url):
             raise BridgeError(f"serial port {url}: no such device; check the path (ls /dev/tty*) "

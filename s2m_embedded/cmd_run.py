@@ -34,6 +34,8 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
+import numpy as np
+
 from firmware_bridge.frames import FramePipeline
 from firmware_bridge.imu_frame import DEFAULT_GAIN
 from firmware_bridge.sources import SampleSource, SourceOptions, check_source, open_source, source_kind
@@ -55,7 +57,7 @@ from .live_session import InputThread, Publisher, run_session
 from .model import load_model
 from .outputs import StreamingOutputs
 from .ring import PoseWriter
-from .sequence import FPS
+from .sequence import FPS, Reconstructor
 from .session_file import SessionRecorder
 from .sinks import PoseSink, RingSink, StreamingFiles, abort_all, close_all
 from .status import Counters, Printer, StatusThread
@@ -85,7 +87,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--idle-exit", type=float, metavar="SECONDS",
                         help="stop when no sample arrived for SECONDS (e.g. a finished simulation)")
     parser.add_argument("--wait-for-port", action="store_true",
-                        help="start even if the device is not there yet (wait for it)")
+                        help="start even if the device is not there yet or a socket:// port does not answer "
+                        "(report it, retry with backoff)")
+    parser.add_argument("--discard", action="store_true",
+                        help="run without any output (-o, --ring, --record), for the status line only")
     add_model_arguments(parser)
     add_output_arguments(parser)
     add_gain_argument(parser)
@@ -101,6 +106,14 @@ def _source_spec(args: argparse.Namespace) -> str:
 def _source_options(args: argparse.Namespace) -> SourceOptions:
     return SourceOptions(clock=args.clock, baudrate=args.baud, right=args.port_right, wait=args.wait_for_port,
                          columns=args.columns)
+
+
+def _warm_up(model: Any) -> None:
+    """One throwaway 1-step window before the port opens: the first live window then runs at the
+    speed of the others instead of also paying for first-use costs (buffers, worker start-up)."""
+    W = model.window
+    frames = np.broadcast_to(model.normalizer.insoles_mean.astype(np.float32), (W, 50))
+    Reconstructor(model, steps=1).push(np.ascontiguousarray(frames))
 
 
 def _check_args(args: argparse.Namespace) -> None:
@@ -135,11 +148,15 @@ def _meta(args: argparse.Namespace, spec: str, model_file: Path, steps: int, clo
 def run(args: argparse.Namespace) -> int:
     _check_args(args)
     outputs_paths = check_output_args(args)
+    if not (outputs_paths or args.ring or args.record or args.discard):
+        raise S2MError("no -o, --ring or --record given: the poses would be discarded; name an output "
+                       "(e.g. -o session.npz, --ring poses) or pass --discard to run for the status line only")
     spec = _source_spec(args)
     check_source(spec, _source_options(args))
     model_file = model_path(args.model)
     model = load_model(model_file, threads=args.threads)
     resolve_sampling(args, model)
+    _warm_up(model)
     gain = DEFAULT_GAIN if args.gain is None else args.gain
     clock = args.clock or ("host" if args.port_right or source_kind(spec) == "i2c" else "device")
     printer = Printer(sys.stderr)
@@ -193,6 +210,8 @@ def run(args: argparse.Namespace) -> int:
         inputs = spec + (f" + {args.port_right}" if args.port_right else "")
         printer(f"{inputs} -> {model_file.name} (W {model.window}, {recon.steps} steps {args.sampler})"
                 + (f" -> ring {ring.name!r}" if ring else "") + "; Ctrl-C to stop")
+        for url, problem in (source.port_problems() if hasattr(source, "port_problems") else []):
+            printer(f"waiting for {url}: {problem}; retrying (every 2 s at most)")
         reader.start()
         status.start()
         t_start = time.monotonic()
@@ -212,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
         written = close_all(sinks)  # the ring first: its readers see the end while the files are written
         finished = True
         _summary(printer, signalled, reader, source, counters, recon, publisher, written, recorder, ring,
-                 time.monotonic() - t_start)
+                 time.monotonic() - t_start, args.duration)
         if reader.error is not None:
             e = reader.error
             raise S2MError(f"input stopped: {e}") if not isinstance(e, S2MError) else e
@@ -239,8 +258,18 @@ def run(args: argparse.Namespace) -> int:
 
 def _summary(printer: Printer, signalled: List[str], reader: InputThread, source: Any, counters: Counters,
              recon: AdaptiveReconstructor, publisher: Publisher, written: List[Path],
-             recorder: Optional[SessionRecorder], ring: Optional[RingSink], wall_s: float) -> None:
-    why = signalled[0] if signalled else ("input idle" if reader.ended_idle else "duration reached")
+             recorder: Optional[SessionRecorder], ring: Optional[RingSink], wall_s: float,
+             duration: Optional[float] = None) -> None:
+    if signalled:
+        why = signalled[0]
+    elif reader.error is not None:
+        why = "input error, below"
+    elif reader.ended_idle:
+        why = "input idle"
+    elif duration is not None and wall_s >= duration:
+        why = f"--duration {duration:g} s reached"
+    else:
+        why = "input ended"
     stats = source.stats()
     steps = " -> ".join([str(c[1]) for c in recon.changes] + [str(recon.steps)])
     printer(f"stopped ({why}) after {wall_s:.1f} s: {counters.samples} samples, {counters.frames} frames, "

@@ -107,6 +107,9 @@ class StatusThread(threading.Thread):
         margin = f"{100 * self.margin:+.0f}%" if math.isfinite(self.margin) else "n/a"
         latency = (f"{np.mean(latencies):.2f} s (max {max(latencies):.2f})" if latencies else "n/a")
         stalled = " · NO INPUT" if samples == last[0] else ""
+        problems = self.source.port_problems() if hasattr(self.source, "port_problems") else []
+        if problems:  # a port that does not open (or was lost): say why, it is being retried
+            stalled = " · NO INPUT: " + "; ".join(f"{url}: {why}, retrying" for url, why in problems)
         note = stats.note() if hasattr(stats, "note") else ""  # a network source's bad-input and pace counts
         stalled += f" · {note}" if note else ""
         return (f"in {rate:.0f} Hz ({sides}) · {(frames - last[2]) / dt:.1f} frames/s · "

@@ -199,11 +199,12 @@ def test_user_errors_are_one_line_with_exit_2(bundles: dict, tmp_path: Path) -> 
         return subprocess.run([*CLI, "run", *args], capture_output=True, text=True, timeout=60)
 
     for result, words in [
-        (run("--model", str(bundles[8]), "--port", "/dev/s2m-no-such-tty"), ("no such device",)),
+        (run("--model", str(bundles[8]), "--port", "/dev/s2m-no-such-tty", "--discard"), ("no such device",)),
         (run("--model", str(bundles[8]), "--port", "/dev/null", "-o", str(tmp_path / "x.mp4")), ("x.mp4",)),
-        (run("--model", str(bundles[8]), "--port", "/dev/null", "--steps", "0"), ("--steps 0", "1..8")),
+        (run("--model", str(bundles[8]), "--port", "/dev/null", "--steps", "0", "--discard"), ("--steps 0", "1..8")),
         (run("--model", str(bundles[8]), "--port", "/dev/null", "--record", str(tmp_path / "no" / "r.txt")),
          ("--record", "does not exist")),
+        (run("--model", str(bundles[8]), "--port", "/dev/null"), ("no -o, --ring or --record", "--discard")),
     ]:
         assert result.returncode == 2, result.stderr
         lines = result.stderr.strip().splitlines()

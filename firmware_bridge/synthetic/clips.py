@@ -240,12 +240,14 @@ def _rng(seed: Union[int, Sequence[int]]) -> np.random.Generator:
 
 def make_clip(duration_s: float = 60.0, seed: Union[int, Sequence[int]] = 0, *,
               segments: Optional[Sequence[gait.SegmentSpec]] = None, height: Optional[float] = None,
-              noise: bool = True, residual_pressure: bool = False) -> SyntheticClip:
+              noise: bool = True, residual_pressure: bool = False, stand_first_s: float = 0.0) -> SyntheticClip:
     """A synthetic recording: same seed, same clip.
 
     segments: None for a random sequence lasting duration_s, or a list of `gait.Segment` /
     (kind, duration_s) pairs (kinds: stand, walk, turn, jog, side_step, stop; a pair gets random
     speeds); then the clip lasts their total and duration_s is ignored.
+    stand_first_s: with random segments, the person first stands still this long (within duration_s),
+    as a wearer does while the insoles calibrate their orientation (firmware_bridge.imu_frame).
     height: body height in m (random in 1.55..1.95 when None). noise=False leaves out the random
     sensor noise and biases (readings are still quantised like the device's).
     residual_pressure: add the in-shoe residual pressure real insoles read with the foot off the
@@ -257,7 +259,11 @@ def make_clip(duration_s: float = 60.0, seed: Union[int, Sequence[int]] = 0, *,
     if segments is None:
         if not duration_s > 0:
             raise BridgeError(f"duration_s {duration_s} must be > 0 seconds")
-        plan = gait.random_segments(duration_s, rng)
+        if not 0 <= stand_first_s < duration_s:
+            raise BridgeError(f"stand_first_s {stand_first_s} must be >= 0 and shorter than the clip ({duration_s} s)")
+        plan = gait.random_segments(duration_s - stand_first_s, rng)
+        if stand_first_s > 0:
+            plan = [gait.Segment("stand", float(stand_first_s)), *plan]
     else:
         plan = gait.resolve_segments(segments, rng)
         duration_s = float(sum(s.duration_s for s in plan))
