@@ -12,12 +12,12 @@ frames exactly. `fill_gaps` is the batch form over a whole resampled sequence.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, List, NamedTuple, Optional, Sequence
+from typing import Iterable, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
 from .features import FEATURES, FEATURES_PER_SIDE, SIDES, side_offset
-from .imu_frame import DEFAULT_GAIN, WorldFrameStream
+from .imu_frame import DEFAULT_CALIBRATION_S, DEFAULT_GAIN, WorldFrameStream
 from .resample import FLAG_INPUT_FILLED, FLAG_INPUT_HELD, Flag, FrameAssembler, Resampled
 from .samples import Sample
 
@@ -34,39 +34,73 @@ class ModelFrame(NamedTuple):
 
 
 class GapFiller:
-    """Resampled frames -> frames the model accepts (it refuses NaN).
+    """Resampled frames -> frames the model accepts (it refuses NaN), one out for every one in.
 
     A side that is MISSING (silent for longer than max_gap_s) gets its last real features held,
-    and the pose is flagged FLAG_INPUT_HELD; frames before both sides have had a real frame are
-    dropped (there is nothing to hold yet). A FILLED side (interpolated across lost samples) only
-    sets FLAG_INPUT_FILLED.
+    and the pose is flagged FLAG_INPUT_HELD. Before a side's first real frame there is nothing to
+    hold yet (an insole switched on late): those leading frames wait, and when its first real
+    frame comes they are released with it held backwards, flagged FLAG_INPUT_HELD too. So every
+    frame gets a pose; live, only the start waits for the late insole. Frames still waiting at
+    `flush()` (a side that never sent anything) or beyond MAX_WAITING are dropped and counted.
+    A FILLED side (interpolated across lost samples) only sets FLAG_INPUT_FILLED.
     """
+
+    MAX_WAITING = 30 * 60  # frames kept for a side that has not started: a minute at 30 Hz
 
     def __init__(self) -> None:
         self._last: List[Optional[np.ndarray]] = [None, None]
-        self.dropped = 0  # leading frames without both sides
-        self.held = 0  # frames with a side held
+        self._first: List[Optional[np.ndarray]] = [None, None]  # each side's first real features
+        self._waiting: List[Tuple[float, np.ndarray, int, List[int]]] = []  # (t, features, flags, sides to fill)
+        self.dropped = 0  # frames without a side that never had a real frame
+        self.held = 0  # frames with a side held (forwards or, at the start, backwards)
 
-    def push(self, t_s: float, features: np.ndarray, flags: Sequence[int]) -> Optional[ModelFrame]:
+    def push(self, t_s: float, features: np.ndarray, flags: Sequence[int]) -> List[ModelFrame]:
         out = np.array(features, np.float32)  # [50]
         pose_flags = 0
+        unknown: List[int] = []
         for column, side in enumerate(SIDES):
-            block = slice(side_offset(side), side_offset(side) + FEATURES_PER_SIDE)
+            block = _block(side)
             if int(flags[column]) == Flag.MISSING or not np.isfinite(out[block]).all():
                 if self._last[column] is None:
-                    pose_flags = -1
+                    unknown.append(column)
                     continue
                 out[block] = self._last[column]
                 pose_flags |= FLAG_INPUT_HELD
             else:
                 self._last[column] = out[block].copy()
+                if self._first[column] is None:
+                    self._first[column] = self._last[column]
                 if int(flags[column]) == Flag.FILLED:
                     pose_flags |= FLAG_INPUT_FILLED
-        if pose_flags < 0 or any(last is None for last in self._last):
-            self.dropped += 1
-            return None
+        if unknown:
+            self._waiting.append((float(t_s), out, pose_flags, unknown))
+            if len(self._waiting) > self.MAX_WAITING:
+                self._waiting.pop(0)
+                self.dropped += 1
+            return []
+        released = self._release()
         self.held += bool(pose_flags & FLAG_INPUT_HELD)
-        return ModelFrame(float(t_s), out, pose_flags)
+        return released + [ModelFrame(float(t_s), out, pose_flags)]
+
+    def flush(self) -> List[ModelFrame]:
+        """End of the stream: frames still waiting for a side that never sent are dropped."""
+        self.dropped += len(self._waiting)
+        self._waiting = []
+        return []
+
+    def _release(self) -> List[ModelFrame]:
+        out: List[ModelFrame] = []
+        for t, features, pose_flags, unknown in self._waiting:
+            for column in unknown:
+                features[_block(SIDES[column])] = self._first[column]
+            self.held += 1
+            out.append(ModelFrame(t, features, pose_flags | FLAG_INPUT_HELD))
+        self._waiting = []
+        return out
+
+
+def _block(side: str) -> slice:
+    return slice(side_offset(side), side_offset(side) + FEATURES_PER_SIDE)
 
 
 @dataclass
@@ -86,17 +120,17 @@ class FrameTable:
 def fill_gaps(resampled: Resampled) -> FrameTable:
     """GapFiller over a whole resampled sequence (batch-resampled exports)."""
     filler = GapFiller()
-    frames = [f for f in (filler.push(t, x, fl) for t, x, fl in
-                          zip(resampled.t_s, resampled.features, resampled.flags)) if f is not None]
-    return frame_table(frames, filler)
+    frames = [f for t, x, fl in zip(resampled.t_s, resampled.features, resampled.flags) for f in filler.push(t, x, fl)]
+    return frame_table(frames + filler.flush(), filler)
 
 
-def stream_frames(samples: Iterable[Sample], gain: float = DEFAULT_GAIN) -> FrameTable:
+def stream_frames(samples: Iterable[Sample], gain: float = DEFAULT_GAIN,
+                  calibration_s: float = DEFAULT_CALIBRATION_S) -> FrameTable:
     """Model frames of samples in arrival order (a recording's): what FramePipeline gave live.
 
     The samples are consumed as they come (an iterator streams a file through), and the frames
     are kept as arrays only, about 210 bytes per 30 Hz frame."""
-    pipeline = FramePipeline(gain)
+    pipeline = FramePipeline(gain, calibration_s)
     table = _TableBuilder()
     for s in samples:
         table.extend(pipeline.push(s))
@@ -140,8 +174,8 @@ def frame_table(frames: Sequence[ModelFrame], filler: GapFiller) -> FrameTable:
 class FramePipeline:
     """Live samples (IMU frame) -> model frames: world frame, 30 Hz resampling, gap filling."""
 
-    def __init__(self, gain: float = DEFAULT_GAIN) -> None:
-        self.world = WorldFrameStream(gain=gain)
+    def __init__(self, gain: float = DEFAULT_GAIN, calibration_s: float = DEFAULT_CALIBRATION_S) -> None:
+        self.world = WorldFrameStream(gain=gain, calibration_s=calibration_s)
         self.assembler = FrameAssembler(rate=FRAME_RATE, max_gap_s=MAX_GAP_S)
         self.filler = GapFiller()
 
@@ -156,8 +190,7 @@ class FramePipeline:
         out: List[ModelFrame] = []
         for converted in self.world.flush():
             out += self._frames(self.assembler.push(converted))
-        return out + self._frames(self.assembler.flush())
+        return out + self._frames(self.assembler.flush()) + self.filler.flush()
 
     def _frames(self, frames: list) -> List[ModelFrame]:
-        made = (self.filler.push(f.t_s, f.features, f.flags) for f in frames)
-        return [m for m in made if m is not None]
+        return [m for f in frames for m in self.filler.push(f.t_s, f.features, f.flags)]

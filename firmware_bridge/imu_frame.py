@@ -51,6 +51,7 @@ DEFAULT_RATE_GATE_DPS = 60.0
 DEFAULT_BIAS_GAIN = 0.05  # 1/s^2: the bias estimate follows drift over tens of seconds
 SOURCE_FRAMES = ("imu", "world")
 WORLD_UP: Vec = (0.0, 1.0, 0.0)
+NOMINAL_UP: Vec = (0.0, 0.0, 1.0)  # local frame: +Z reads +1 g on an insole lying flat (real exports)
 _CALIBRATION_TOLERANCE_G = 0.3  # a resting accelerometer reads 1 g; further off = not at rest
 
 
@@ -181,7 +182,14 @@ class InsoleAttitude:
         return self.quaternion is not None
 
     def calibrate(self, acc: np.ndarray, gyro: np.ndarray) -> None:
-        """Initial attitude (and gyro bias) from samples of a standing still window, IMU units."""
+        """Initial attitude (and gyro bias) from samples of a standing still window, IMU units.
+
+        calibration_s 0 (a recording that starts in motion): no window to trust, so the insole is
+        taken as lying flat (NOMINAL_UP, the axis a resting Moticon insole reads +1 g on) with no gyro
+        bias; the tilt correction (gain > 0) then turns it toward gravity during the first stances."""
+        if self.config.calibration_s == 0:
+            self.quaternion = shortest_arc(NOMINAL_UP, WORLD_UP)
+            return
         acc = np.asarray(acc, np.float64).reshape(-1, 3)  # [K, 3] g
         gyro = np.asarray(gyro, np.float64).reshape(-1, 3)  # [K, 3] deg/s
         if len(acc) == 0:
@@ -192,8 +200,9 @@ class InsoleAttitude:
         if abs(magnitude - 1.0) > _CALIBRATION_TOLERANCE_G:
             raise BridgeError(
                 f"insole {self.side}: mean acceleration over the calibration window is {magnitude:.2f} g, "
-                "not ~1 g: stand still for the first calibration_s seconds, or pass "
-                "source_frame='world' if the data is already gravity-free world-frame")
+                "not ~1 g: stand still for the first calibration_s seconds (s2m: --calibration SECONDS; "
+                "--calibration 0 for a recording that starts in motion), or pass source_frame='world' if "
+                "the data is already gravity-free world-frame")
         self.quaternion = shortest_arc((up[0], up[1], up[2]), WORLD_UP)
         if self.config.remove_gyro_bias:
             rates = np.array([to_local_rate(self.side, g) for g in gyro])

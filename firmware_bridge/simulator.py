@@ -525,7 +525,7 @@ def run(args: argparse.Namespace) -> int:
     if counters.host_gone:
         stopped = f"the host closed the port {HOST_GONE_S:g} s ago"
     print(counters.summary() + (f"; stopped: {stopped}" if stopped else ""), file=sys.stderr, flush=True)
-    return 0
+    return 130 if stopped == "interrupted" else 0
 
 
 def _run_network(args: argparse.Namespace, samples: SampleFeed) -> int:
@@ -545,7 +545,7 @@ def _run_network(args: argparse.Namespace, samples: SampleFeed) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
     print(f"simulate: sent {counters.sent} records to udp://{args.udp}{stopped}", file=sys.stderr)
-    return 0
+    return 130 if stopped else 0
 
 
 def _raise_interrupt(signum: int, frame: object) -> None:

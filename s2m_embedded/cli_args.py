@@ -10,7 +10,7 @@ import math
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
-from firmware_bridge.imu_frame import DEFAULT_GAIN
+from firmware_bridge.imu_frame import DEFAULT_CALIBRATION_S, DEFAULT_GAIN
 
 from .contact import add_contact_argument
 from .errors import S2MError
@@ -56,6 +56,11 @@ def add_gain_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gain", type=float, metavar="G",
                         help=f"orientation filter gain of the IMU frame, rad/s per rad (default {DEFAULT_GAIN}; "
                         "0 = pure gyro integration as in the paper; a --record file's own gain by default)")
+    parser.add_argument("--calibration", type=float, metavar="SECONDS",
+                        help=f"the insoles' IMU calibration: the first SECONDS of each insole are taken as standing "
+                        f"still to find which way is up (default {DEFAULT_CALIBRATION_S:g}; a --record file's own; "
+                        "0 for a recording that starts in motion: the insoles are taken as lying flat). Those frames "
+                        "get poses too, once the calibration is known")
 
 
 def model_path(arg: Optional[str], recorded: Optional[str] = None) -> Path:
@@ -123,5 +128,10 @@ def check_output_args(args: argparse.Namespace) -> List[Path]:
 
 
 def check_gain(args: argparse.Namespace) -> None:
+    """--gain and --calibration (the IMU frame's settings)."""
     if args.gain is not None and not (math.isfinite(args.gain) and args.gain >= 0):
         raise S2MError(f"--gain {args.gain}: give a number >= 0")
+    calibration = getattr(args, "calibration", None)
+    if calibration is not None and not (math.isfinite(calibration) and 0 <= calibration <= 60):
+        raise S2MError(f"--calibration {calibration}: give the seconds of standing still at the start, 0..60 "
+                       "(0: the recording starts in motion)")

@@ -106,8 +106,9 @@ def _config(args: argparse.Namespace, model: Model, model_file: Path, data: Repl
         "command": "s2m replay", "version": __version__, "source": str(args.recording), "source_kind": data.kind,
         "model": str(model_file), "model_name": model.config.get("name"), "normalizer_id": model.normalizer.id,
         "window": model.window, "diffusion_T": model.diffusion_steps, "steps": steps, "sampler": args.sampler,
-        "w": args.w, "seed": args.seed, "vertical_th": bool(args.vertical_th), "gain": data.gain, "fps": FPS,
-        "frames": len(data.frames), "dropped_leading_frames": data.frames.dropped,
+        "w": args.w, "seed": args.seed, "vertical_th": bool(args.vertical_th), "gain": data.gain,
+        "calibration_s": data.calibration_s, "fps": FPS,
+        "frames": len(data.frames), "dropped_frames": data.frames.dropped,
         "held_frames": data.frames.held, "events": len(data.events), "contact": args.contact,
     }
 
@@ -120,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
     path = Path(args.recording)
     if not (math.isfinite(args.pace) and args.pace >= 0):
         raise S2MError(f"--pace {args.pace}: give a number >= 0 (times real time; 0 = as fast as possible)")
-    data = load_input(path, args.gain)
+    data = load_input(path, args.gain, args.calibration)
     model_file = model_path(args.model, data.header.get("Model"))
     model = load_model(model_file, threads=args.threads)
     resolve_sampling(args, model, data.header)
@@ -175,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
           f"real time", file=err)
     print(f"s2m replay: {distance_line(path, data.kind, motion.root)}", file=err)
     if frames.dropped or frames.held:
-        print(f"s2m replay: input: {frames.dropped} leading frames without both insoles dropped, "
+        print(f"s2m replay: input: {frames.dropped} frames dropped (an insole that never sent), "
               f"{frames.held} frames with a silent insole held", file=err)
     if written:
         print(f"s2m replay: wrote {', '.join(str(p) for p in written)}", file=err)

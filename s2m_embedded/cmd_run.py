@@ -37,7 +37,7 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 
 from firmware_bridge.frames import FramePipeline
-from firmware_bridge.imu_frame import DEFAULT_GAIN
+from firmware_bridge.imu_frame import DEFAULT_CALIBRATION_S, DEFAULT_GAIN
 from firmware_bridge.sources import SampleSource, SourceOptions, check_source, open_source, source_kind
 
 from . import __version__
@@ -134,9 +134,10 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 def _meta(args: argparse.Namespace, spec: str, model_file: Path, steps: int, clock: str,
-          gain: float) -> Dict[str, str]:
+          gain: float, calibration_s: float) -> Dict[str, str]:
     meta = {"Recorded by": f"s2m run {__version__}", "Start time": datetime.now().astimezone().isoformat(),
-            "Source": spec, "Clock": clock, "Gain": repr(gain), "Model": str(model_file), "Steps": str(steps),
+            "Source": spec, "Clock": clock, "Gain": repr(gain), "Calibration": repr(calibration_s),
+            "Model": str(model_file), "Steps": str(steps),
             "Sampler": args.sampler, "Seed": str(args.seed), "Guidance": repr(args.w)}
     if source_kind(spec) == "serial":
         meta["Port"] = spec
@@ -158,6 +159,7 @@ def run(args: argparse.Namespace) -> int:
     resolve_sampling(args, model)
     _warm_up(model)
     gain = DEFAULT_GAIN if args.gain is None else args.gain
+    calibration_s = DEFAULT_CALIBRATION_S if args.calibration is None else args.calibration
     clock = args.clock or ("host" if args.port_right or source_kind(spec) == "i2c" else "device")
     printer = Printer(sys.stderr)
     recon = AdaptiveReconstructor(model, steps=args.steps, sampler=args.sampler, w=args.w, seed=args.seed,
@@ -168,8 +170,8 @@ def run(args: argparse.Namespace) -> int:
         "clock": clock, "record": args.record, "model": str(model_file), "model_name": model.config.get("name"),
         "normalizer_id": model.normalizer.id, "window": model.window, "diffusion_T": model.diffusion_steps,
         "steps": recon.steps, "sampler": args.sampler, "w": args.w, "seed": args.seed,
-        "vertical_th": bool(args.vertical_th), "gain": gain, "fps": FPS, "source_kind": "live",
-        "contact": args.contact,
+        "vertical_th": bool(args.vertical_th), "gain": gain, "calibration_s": calibration_s, "fps": FPS,
+        "source_kind": "live", "contact": args.contact,
     }
     counters = Counters(steps=recon.steps)
     stop = threading.Event()
@@ -198,13 +200,15 @@ def run(args: argparse.Namespace) -> int:
             outputs = StreamingOutputs(outputs_paths, fps=FPS, config=config, skeleton=args.skeleton,
                                        report=lambda line: printer(f"error: {line}"))
             sinks.append(StreamingFiles(outputs))
-        recorder = SessionRecorder(args.record, _meta(args, spec, model_file, recon.steps, clock, gain),
+        recorder = SessionRecorder(args.record, _meta(args, spec, model_file, recon.steps, clock, gain,
+                                                      calibration_s),
                                    report=lambda line: printer(f"error: {line}")) if args.record else None
         options = _source_options(args)
         options.clock = clock
         source = open_source(spec, options)
         frames: queue.Queue[Any] = queue.Queue()
-        reader = InputThread(source, FramePipeline(gain), recorder, frames, stop, counters, args.idle_exit)
+        reader = InputThread(source, FramePipeline(gain, calibration_s), recorder, frames, stop, counters,
+                             args.idle_exit)
         status = StatusThread(counters, source, printer, status_done)
         publisher = Publisher(sinks, counters, contact=args.contact == "on")
         inputs = spec + (f" + {args.port_right}" if args.port_right else "")

@@ -22,7 +22,7 @@ import numpy as np
 
 from firmware_bridge.features import FEATURES
 from firmware_bridge.frames import FrameTable, stream_frames
-from firmware_bridge.imu_frame import DEFAULT_GAIN
+from firmware_bridge.imu_frame import DEFAULT_CALIBRATION_S, DEFAULT_GAIN
 from firmware_bridge.opengo import Event, read_opengo
 
 from . import bounded
@@ -39,6 +39,7 @@ class ReplayInput:
     kind: str  # "opengo", "session" or "npz"
     truth: Optional[np.ndarray] = None  # [F, 22, 3]
     gain: Optional[float] = None
+    calibration_s: Optional[float] = None  # the IMU calibration window the frames were made with
     notes: List[str] = field(default_factory=list)
     header: Dict[str, str] = field(default_factory=dict)  # a session recording's header lines
     events: List[Event] = field(default_factory=list)  # an OpenGo export's marked events
@@ -77,7 +78,7 @@ def _load_npz(path: Path) -> ReplayInput:
     return ReplayInput(FrameTable(t, insole, flags), "npz", truth)
 
 
-def load_input(path: Path, gain: Optional[float] = None) -> ReplayInput:
+def load_input(path: Path, gain: Optional[float] = None, calibration_s: Optional[float] = None) -> ReplayInput:
     """Read RECORDING (module docstring) into model frames."""
     if not path.exists():
         raise S2MError(f"{path}: no such recording")
@@ -88,14 +89,20 @@ def load_input(path: Path, gain: Optional[float] = None) -> ReplayInput:
     if _is_session_file(path):
         session = read_session(path)
         g = session.gain if gain is None else gain
-        result = ReplayInput(stream_frames(session.samples, g), "session", gain=g, header=session.meta)
+        c = session.calibration_s if calibration_s is None else calibration_s
+        result = ReplayInput(stream_frames(session.samples, g, c), "session", gain=g, header=session.meta,
+                             calibration_s=c)
         if not session.complete:
             result.notes.append("partial recording: the session did not end cleanly; replaying what was saved")
         return result
     g = DEFAULT_GAIN if gain is None else gain
-    recording = read_opengo(path)
+    # trim=False: rows before the second insole's first sample are kept (the export's time column
+    # starts there), so that every frame of the export gets a pose (GapFiller holds that insole back)
+    recording = read_opengo(path, trim=False)
     # streamed: the file's rows pass through once, only the 30 Hz frames are kept
-    result = ReplayInput(stream_frames(recording.samples(), g), "opengo", gain=g, events=recording.events)
+    c = DEFAULT_CALIBRATION_S if calibration_s is None else calibration_s
+    result = ReplayInput(stream_frames(recording.samples(), g, c), "opengo", gain=g, events=recording.events,
+                         calibration_s=c)
     if recording.events_omitted:
         result.notes.append(f"{recording.events_omitted} marked events past the first {len(recording.events)} "
                             "were left out of the outputs")

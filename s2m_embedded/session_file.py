@@ -43,7 +43,7 @@ import numpy as np
 
 from firmware_bridge.errors import BridgeError
 from firmware_bridge.features import FEATURES_PER_SIDE, SIDES, side_offset
-from firmware_bridge.imu_frame import DEFAULT_GAIN
+from firmware_bridge.imu_frame import DEFAULT_CALIBRATION_S, DEFAULT_GAIN
 from firmware_bridge.opengo import Recording, read_opengo
 from firmware_bridge.samples import Sample
 
@@ -218,6 +218,14 @@ class SessionRecording:
             return float(self.meta.get("Gain", DEFAULT_GAIN))
         except ValueError:
             raise S2MError(f"{self.path}: header 'Gain: {self.meta['Gain']}' is not a number") from None
+
+    @property
+    def calibration_s(self) -> float:
+        """The IMU calibration window the live session used (sessions recorded without one: the default)."""
+        try:
+            return float(self.meta.get("Calibration", DEFAULT_CALIBRATION_S))
+        except ValueError:
+            raise S2MError(f"{self.path}: header 'Calibration: {self.meta['Calibration']}' is not a number") from None
 
 
 def is_session(meta: Dict[str, str]) -> bool:

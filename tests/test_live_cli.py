@@ -119,7 +119,7 @@ def test_simulator_stops_when_its_reader_is_gone_and_reports_on_sigterm(tmp_path
             time.sleep(0.3)
             assert host.read(64)
             sim.p.send_signal(signal.SIGTERM)
-            assert sim.finish(timeout=20) == 0, sim.stderr
+            assert sim.finish(timeout=20) == 130, sim.stderr  # stopped by a signal, summary first
     finally:
         sim.kill()
     assert "simulate: sent " in sim.stderr and "stopped: interrupted" in sim.stderr, sim.stderr
