@@ -72,7 +72,7 @@ def test_replay_of_a_real_recording_writes_npz_bvh_jsonl(replayed: dict, recordi
     npz, out = replayed["npz"], replayed["dir"]
     expected = load_input(recordings / FAST).frames  # world frame, 30 Hz, gap-filled
     F = len(expected)
-    assert F == 284  # 10 s of both insoles at 30 Hz (the left one starts late)
+    assert F == 302  # the export's 10.06 s at 30 Hz (the late left insole held backwards)
     assert np.array_equal(npz["insole"], expected.features) and np.array_equal(npz["t"], expected.t_s)
     assert npz["global_joints"].shape == (F, 22, 3) and npz["root"].shape == (F, 3)
     assert npz["relative_joints"].shape == (F, 21, 3) and npz["poses_normalized"].shape == (F, 66)
@@ -109,7 +109,7 @@ def test_window_by_window_replay_matches_the_whole_sequence_reconstruction(bundl
     streamed = reconstruct_windows(model, frames, steps=4, sampler="ddpm", w=1.0, seed=3, vertical_th=False,
                                    on_poses=lambda part, done: seen.append(done))
     whole = reconstruct(model, frames, steps=4, seed=3)
-    assert len(streamed) == len(frames) == 509
+    assert len(streamed) == len(frames) == 526
     assert seen == list(range(1, len(seen) + 1)) and seen[-1] == whole.info["windows"]
     np.testing.assert_allclose(streamed.global_joints, whole.global_joints, atol=2e-5)
 
@@ -164,7 +164,7 @@ def test_replay_publishes_every_pose_to_a_ring_reader_process(bundle: Path, reco
     assert result.returncode == 0, result.stderr
     assert reader.returncode == 0, stderr
     stats = json.loads(stdout)
-    assert stats == {"received": 284, "lost": 0, "torn": 0, "seqs_in_order": True}
+    assert stats == {"received": 302, "lost": 0, "torn": 0, "seqs_in_order": True}
     np.testing.assert_array_equal(np.load(tmp_path / "ring.npy"), np.load(tmp_path / "out.npz")["global_joints"])
     assert not Path(f"/dev/shm/{name}").exists()  # closed and unlinked
 
