@@ -130,8 +130,7 @@ def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: Optional[int
         raise S2MError(f"--steps {steps}: use 1..{model.diffusion_steps} respaced steps "
                        f"({model.diffusion_steps} is the authors' full chain)")
     started = time.perf_counter()
-    # the outputs' frame (floor.py), the frame the synthetic ground truth is in
-    motion = FloorPlacement().place(reconstruct(model, clip.insole, steps=steps, sampler=sampler, seed=seed))
+    motion = reconstruct(model, clip.insole, steps=steps, sampler=sampler, seed=seed)
     took = time.perf_counter() - started
     truth = clip.joints
     base = mean_pose_baseline(model, truth)
@@ -146,6 +145,7 @@ def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: Optional[int
         checks = {"raw": consistency(raw.global_joints, clip.insole), "stage": consistency(motion.global_joints,
                                                                                         clip.insole),
                   "truth": consistency(truth, clip.insole)}
+    motion = FloorPlacement().place(motion)  # the outputs' frame (floor.py), the ground truth's frame
     return DemoResult(
         clip=clip, motion=motion, metrics=compute_metrics(motion.global_joints, truth, clip.fps),
         baseline={"MPJPE": mpjpe(base, truth), "MPJPE_legs": mpjpe_legs(base, truth)},

@@ -23,6 +23,7 @@ motion, stairs or jumps, is): the demo model drifts by a few cm over tens of sec
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Optional
 
 import numpy as np
@@ -53,5 +54,5 @@ class FloorPlacement:
         if self.offset is None:
             self.offset = -float(np.median(sole_heights(part.global_joints)))
         lift = np.array([0.0, self.offset, 0.0], F32)
-        return Motion(part.global_joints + lift, part.root + lift, part.relative_joints, part.poses_normalized,
-                      fps=part.fps, start=part.start, info=dict(part.info))
+        # every other field (contact state, foot locks, ...) as it was
+        return replace(part, global_joints=part.global_joints + lift, root=part.root + lift, info=dict(part.info))

@@ -60,6 +60,8 @@ def test_placement_lifts_raw_poses_by_one_constant() -> None:
     assert np.allclose(np.median(sole_heights(first.global_joints)), 0, atol=1e-6)
     np.testing.assert_array_equal(first.relative_joints, raw.relative_joints[:100])
     assert raw.global_joints[0, 0, 1] < -0.8  # the model's own arrays are untouched
+    raw.contact = np.ones((120, 4), np.uint8)
+    assert FloorPlacement().place(raw).contact is raw.contact  # other fields travel with the poses
 
 
 def raw_slice(m: Motion, a: int, b: int) -> Motion:
