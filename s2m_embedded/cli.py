@@ -20,6 +20,7 @@ COMMANDS = {
     "replay": ("s2m_embedded.cmd_replay", "reconstruct a recorded session into BVH/NPZ/JSONL"),
     "run": ("s2m_embedded.cmd_run", "live reconstruction from serial insoles"),
     "tail": ("s2m_embedded.cmd_tail", "print poses from a shared-memory ring as JSON lines"),
+    "view": ("s2m_embedded.cmd_view", "play a pose file (.npz, .jsonl) in a web browser"),
     "gait": ("s2m_embedded.cmd_gait", "gait report from the insoles: events, strides, speed, distance"),
     "demo": ("s2m_embedded.cmd_demo", "reconstruct a synthetic walk with the bundled demo model"),
     "verify": ("weights_tools.verify", "compare a bundle against its PyTorch checkpoints"),
