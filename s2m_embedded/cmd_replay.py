@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List, TextIO
 
-from . import __version__
+from . import __version__, network
 from .cli_args import (
     add_gain_argument,
     add_model_arguments,
@@ -55,6 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pace", type=float, default=0.0, metavar="X",
                         help="publish poses at X times real time (for ring consumers; default 0 = at once)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    network.add_arguments(parser)
 
 
 # ---- progress ----------------------------------------------------------------------------------
@@ -121,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
     path = Path(args.recording)
     if not (math.isfinite(args.pace) and args.pace >= 0):
         raise S2MError(f"--pace {args.pace}: give a number >= 0 (times real time; 0 = as fast as possible)")
+    network.check_args(args)
     data = load_input(path, args.gain, args.calibration)
     model_file = model_path(args.model, data.header.get("Model"))
     model = load_model(model_file, threads=args.threads)
@@ -131,15 +133,31 @@ def run(args: argparse.Namespace) -> int:
     if F < W:
         raise S2MError(f"{path}: {F} frames ({F / FPS:.2f} s at 30 Hz) after dropping {data.frames.dropped} "
                        f"without both insoles; the model needs at least {W}: use a longer recording")
-    if not outputs and args.ring is None:
+    if not outputs and args.ring is None and not network.wanted(args):
         print("s2m replay: no -o or --ring given: reconstructing for the summary only", file=err)
+    if args.view is not None and args.pace == 0:
+        args.pace = 1.0  # at once, a browser would see only the last pose
+        print("s2m replay: --view: poses published at real time (--pace 1)", file=err)
     total_windows = len(plan_windows(F, W))
-    progress = Progress(total_windows, err, "s2m replay", enabled=not args.quiet)
+    progress = Progress(total_windows, err, "s2m replay", enabled=not args.quiet and args.view is None)
     frames = data.frames
     events = event_records(data.events, frames.t_s, FPS) if data.events else None
-    ring = RingSink(PoseWriter(args.ring, args.ring_capacity, fps=FPS), pace=args.pace) if args.ring else None
+    ring_name = network.ring_name(args)
+    net = network.NetworkOutputs(args, pace=args.pace, report=lambda line: print(f"s2m replay: {line}", file=err)) \
+        if network.wanted(args) else None
+    ring = None
+    try:
+        ring = RingSink(PoseWriter(ring_name, args.ring_capacity, fps=FPS), pace=args.pace) if ring_name else None
+        if net is not None and ring is not None:
+            net.start_view(ring.name, f"s2m replay {path.name}")
+    except BaseException:
+        if net is not None:
+            net.abort()
+        raise
     files = ClipFiles(outputs, config={}, skeleton=args.skeleton, events=events)
-    sinks: List[PoseSink] = ([ring] if ring is not None else []) + [files]
+    # the network sinks only queue what they get: before a paced ring, which sleeps until each pose is due
+    sinks: List[PoseSink] = (net.before_ring + net.after_ring if net is not None else []) \
+        + ([ring] if ring is not None else []) + [files]
 
     t0 = time.monotonic()
     floor = FloorPlacement()  # every output in the world frame of floor.py
@@ -158,11 +176,17 @@ def run(args: argparse.Namespace) -> int:
                                      contact=args.contact == "on", raw_parts=raw_parts)
     except BaseException:
         abort_all(sinks)
+        if net is not None:
+            net.abort()
         raise
     finally:
         progress.close()
     if ring is not None:
         ring.close()
+    if net is not None:
+        for sink in net.after_ring:
+            sink.close()
+        net.close()
     wall = time.monotonic() - t0
     motion = floor.place(motion)  # the offset the first window fixed
     steps = int(motion.info["steps"])

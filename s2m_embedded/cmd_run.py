@@ -40,7 +40,7 @@ from firmware_bridge.frames import FramePipeline
 from firmware_bridge.imu_frame import DEFAULT_CALIBRATION_S, DEFAULT_GAIN
 from firmware_bridge.sources import SampleSource, SourceOptions, check_source, open_source, source_kind
 
-from . import __version__
+from . import __version__, network
 from .cli_args import (
     add_gain_argument,
     add_model_arguments,
@@ -94,6 +94,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_model_arguments(parser)
     add_output_arguments(parser)
     add_gain_argument(parser)
+    network.add_arguments(parser)
 
 
 def _source_spec(args: argparse.Namespace) -> str:
@@ -125,6 +126,7 @@ def _check_args(args: argparse.Namespace) -> None:
     if args.min_steps < 1:
         raise S2MError(f"--min-steps {args.min_steps}: give at least 1")
     check_gain(args)
+    network.check_args(args)
     if args.record is not None:
         record = Path(args.record)
         if not (record.parent if str(record.parent) else Path(".")).is_dir():
@@ -189,17 +191,26 @@ def run(args: argparse.Namespace) -> int:
     recorder: Optional[SessionRecorder] = None
     source: Optional[SampleSource] = None
     reader: Optional[InputThread] = None
+    net: Optional[network.NetworkOutputs] = None
     finished = False
     status_done = threading.Event()
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        if args.ring:
-            ring = RingSink(PoseWriter(args.ring, args.ring_capacity, fps=FPS))
+        ring_name = network.ring_name(args)
+        if network.wanted(args):
+            net = network.NetworkOutputs(args, pace=1.0, report=printer)
+            sinks += net.before_ring
+        if ring_name:
+            ring = RingSink(PoseWriter(ring_name, args.ring_capacity, fps=FPS))
             sinks.append(ring)
+            if net is not None:
+                net.start_view(ring.name, f"s2m run {spec}")
         if outputs_paths:
             outputs = StreamingOutputs(outputs_paths, fps=FPS, config=config, skeleton=args.skeleton,
                                        report=lambda line: printer(f"error: {line}"))
             sinks.append(StreamingFiles(outputs))
+        if net is not None:
+            sinks += net.after_ring
         recorder = SessionRecorder(args.record, _meta(args, spec, model_file, recon.steps, clock, gain,
                                                       calibration_s),
                                    report=lambda line: printer(f"error: {line}")) if args.record else None
@@ -210,6 +221,7 @@ def run(args: argparse.Namespace) -> int:
         reader = InputThread(source, FramePipeline(gain, calibration_s), recorder, frames, stop, counters,
                              args.idle_exit)
         status = StatusThread(counters, source, printer, status_done)
+        status.extra = net.status if net is not None else None
         publisher = Publisher(sinks, counters, contact=args.contact == "on")
         inputs = spec + (f" + {args.port_right}" if args.port_right else "")
         printer(f"{inputs} -> {model_file.name} (W {model.window}, {recon.steps} steps {args.sampler})"
@@ -233,6 +245,8 @@ def run(args: argparse.Namespace) -> int:
         config["step_changes"] = [list(c) for c in recon.changes]
         config["frames"] = publisher.published
         written = close_all(sinks)  # the ring first: its readers see the end while the files are written
+        if net is not None:
+            net.close()
         finished = True
         _summary(printer, signalled, reader, source, counters, recon, publisher, written, recorder, ring,
                  time.monotonic() - t_start, args.duration)
@@ -256,6 +270,8 @@ def run(args: argparse.Namespace) -> int:
             if reader is not None and reader.is_alive():
                 reader.join(timeout=5.0)  # it owns the recorder until it ends
             abort_all(sinks)
+            if net is not None:
+                net.abort()
             if recorder is not None:
                 recorder.abort()
 

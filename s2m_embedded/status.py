@@ -12,7 +12,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Deque, Dict, List, TextIO, Tuple
+from typing import Callable, Deque, Dict, List, Optional, TextIO, Tuple
 
 import numpy as np
 
@@ -79,6 +79,7 @@ class StatusThread(threading.Thread):
         super().__init__(name="s2m-status", daemon=True)
         self.counters, self.source, self.printer, self.done = counters, source, printer, done
         self.margin = float("nan")
+        self.extra: Optional[Callable[[], str]] = None  # more fields (network outputs), appended when not empty
 
     def run(self) -> None:
         c = self.counters
@@ -93,7 +94,9 @@ class StatusThread(threading.Thread):
                 window_s, c.window_s = c.window_s, []
                 latencies, c.latencies = c.latencies, []
                 budget, steps, poses = c.budget_s, c.steps, c.poses
-            self.printer(self.line(current, last, dt, window_s, latencies, budget, steps, poses))
+            line = self.line(current, last, dt, window_s, latencies, budget, steps, poses)
+            more = self.extra() if self.extra is not None else ""
+            self.printer(f"{line} · {more}" if more else line)
             last, last_t = current, now
 
     def line(self, current: tuple, last: tuple, dt: float, window_s: List[float], latencies: List[float],

@@ -38,6 +38,7 @@ from .clip import PRESSURE_COLUMNS, contact_from_flags
 PAGE = Path(__file__).with_name("page.html")
 CLIENT_QUEUE = 256  # poses a browser may fall behind (8.5 s at 30 Hz) before its oldest are dropped
 HEARTBEAT_S = 10.0  # an idle event stream gets a comment this often (proxies, dead-peer detection)
+SEND_BUFFER = 64 << 10  # bytes, about 80 poses
 WRITE_TIMEOUT_S = 10.0  # a browser that takes no data for this long is disconnected
 TAP_FRAMES = 4096  # frames of pressure the tap keeps for the ring reader
 # The insole drawn under each foot: length, width, and its centre ahead of the ankle (metres).
@@ -125,9 +126,10 @@ class LiveFeed(threading.Thread):
     """Reads the ring as one more consumer and hands each new pose to every browser's queue."""
 
     def __init__(self, ring: str, *, tap: Optional[PressureTap] = None, wait_s: float = 30.0,
-                 poll_s: float = 0.01) -> None:
+                 poll_s: float = 0.01, client_queue: int = CLIENT_QUEUE) -> None:
         super().__init__(name="s2m-view-feed", daemon=True)
         self.ring, self.tap, self.wait_s, self.poll_s = ring, tap, wait_s, poll_s
+        self.client_queue = client_queue
         self.clients: Set[ClientQueue] = set()
         self.lock = threading.Lock()
         self.stop = threading.Event()
@@ -137,7 +139,7 @@ class LiveFeed(threading.Thread):
         self.error: Optional[str] = None
 
     def subscribe(self) -> ClientQueue:
-        q = ClientQueue()
+        q = ClientQueue(self.client_queue)
         with self.lock:
             if self.ended:
                 q.put_many([END])
@@ -273,6 +275,9 @@ def _handler_for(viewer: ViewerServer) -> type:
 
         def _events(self, feed: LiveFeed) -> None:
             self.connection.settimeout(WRITE_TIMEOUT_S)
+            # A small send buffer: a slow browser's backlog stays in its bounded queue, where the oldest
+            # poses are dropped, instead of seconds of stale poses in the kernel.
+            self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
             self.send_response(200)
             self.send_header("Content-Type", "text/event-stream")
             self.send_header("Cache-Control", "no-store")
