@@ -15,52 +15,18 @@ import argparse
 import json
 import os
 from pathlib import Path
-from typing import Dict, Optional
+from typing import Optional
 
-import numpy as np
-
-from firmware_bridge.errors import BridgeError
-from firmware_bridge.gait_report import GaitReport, InsoleSeries, analyse, series_from_recording
-from firmware_bridge.opengo import read_opengo
+from firmware_bridge.gait_report import GaitReport, analyse
 
 from .errors import S2MError
-from .session_file import FORMAT_KEY, read_session_table
+from .insole_gait import load_series
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", help="OpenGo text export or `s2m run --record` session file")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.add_argument("--plot", metavar="PNG", help="draw force + events and the feet's paths (needs matplotlib)")
-
-
-def _is_session_file(path: Path) -> bool:
-    with open(path, "rb") as f:
-        head = f.read(4096).decode("utf-8", "replace")
-    return any(line.startswith(f"# {FORMAT_KEY}:") for line in head.splitlines())
-
-
-def load_series(path: Path) -> Dict[str, InsoleSeries]:
-    """Both sides' device-rate samples of an OpenGo export or a session file."""
-    if not path.is_file():
-        raise S2MError(f"{path}: no such recording")
-    if _is_session_file(path):
-        return series_from_recording(read_session_table(path)[0])
-    return series_from_recording(read_opengo(path, fill="keep", trim=False))
-
-
-def distance_line(path: Path, kind: str, root: np.ndarray) -> str:
-    """`s2m replay`'s comparison: the reconstruction's root path on the floor beside the distance
-    the insoles' own gait report measures (device-rate samples: OpenGo exports and session files)."""
-    floor = np.asarray(root, np.float64).reshape(-1, 3)[:, [0, 2]]
-    root_path = float(np.linalg.norm(np.diff(floor, axis=0), axis=1).sum())
-    if kind not in ("opengo", "session"):
-        return f"root path {root_path:.2f} m (an .npz has no device-rate samples for the insoles' own distance)"
-    try:
-        report = analyse(load_series(path))
-    except (BridgeError, S2MError) as e:
-        return f"root path {root_path:.2f} m; insoles' distance not measured ({e})"
-    return (f"root path {root_path:.2f} m; insoles (s2m gait): {report.walking_distance_m:.2f} m walked in "
-            f"{len(report.steps)} steps")
 
 
 def _fmt(x: Optional[float], spec: str) -> str:

@@ -32,11 +32,11 @@ from .cli_args import (
     model_path,
     resolve_sampling,
 )
-from .cmd_gait import distance_line
 from .contact import consistency, format_consistency
 from .errors import S2MError
 from .floor import FloorPlacement
 from .inputs import ReplayInput, load_input
+from .insole_gait import distance_line
 from .metrics import compute_metrics, format_metrics
 from .model import Model, load_model
 from .outputs import event_records

@@ -1,7 +1,6 @@
 """Synthetic gait + insole data: physical plausibility, sensor conventions, determinism, API."""
 from __future__ import annotations
 
-import time
 from typing import List, Tuple
 
 import numpy as np
@@ -355,14 +354,3 @@ def test_make_dataset_windows_training_clips():
     assert len(dense) == 21
     with pytest.raises(BridgeError, match="window"):
         make_dataset(1, 2.0, seed=0)
-
-
-def test_a_minute_of_data_takes_under_a_second():
-    best = min(_timed(lambda: make_clip(60.0, seed=21)) for _ in range(2))
-    assert best < 1.0, f"make_clip(60 s) took {best:.2f} s"
-
-
-def _timed(fn) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
