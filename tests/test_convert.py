@@ -15,6 +15,8 @@ from conftest import REPO, require_torch
 from weights_tools import torch_zip
 from weights_tools.errors import WeightsError
 
+S2M = [sys.executable, "-m", "s2m_embedded.cli"]  # the `s2m` command, whatever PATH holds
+
 BLOCK_TORCH = "import sys; sys.modules['torch'] = None  # any 'import torch' now raises ImportError\n"
 
 
@@ -69,7 +71,7 @@ def test_fixture_converts_without_torch_and_matches_golden(official_dir: Path, t
 def test_info_prints_config_counts_and_hash(official_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "x.s2m.npz"
     assert run_convert(official_dir, "-o", out).returncode == 0
-    proc = subprocess.run(["s2m", "info", str(out), "--json"], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run([*S2M, "info", str(out), "--json"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     info = json.loads(proc.stdout)
     assert info["parameters"] == {"model_prior": 1401919, "model": 1619970, "model_trans": 622595}
@@ -225,5 +227,5 @@ def test_runtime_refuses_truncated_or_foreign_bundles(official_dir: Path, tmp_pa
             w.writestr(name, blob)
     with pytest.raises(S2MError, match="format version 99"):
         load_model(tmp_path / "v2.s2m.npz")
-    proc = subprocess.run(["s2m", "info", str(tmp_path / "cut.s2m.npz")], capture_output=True, text=True)
+    proc = subprocess.run([*S2M, "info", str(tmp_path / "cut.s2m.npz")], capture_output=True, text=True)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1

@@ -33,6 +33,8 @@ from s2m_embedded import ring
 from s2m_embedded.errors import S2MError
 from s2m_embedded.ring import PoseReader, PoseWriter
 
+S2M = [sys.executable, "-m", "s2m_embedded.cli"]  # the `s2m` command, whatever PATH holds
+
 HERE = Path(__file__).resolve()
 FORMAT_DOC = HERE.parent.parent / "s2m_embedded" / "RING_FORMAT.md"
 
@@ -638,7 +640,7 @@ def test_c_reader_follows_a_live_writer(ring_name: str, children: List[Child], t
 
 # --- s2m tail as a subprocess ---------------------------------------------------------------
 def tail(*args: object) -> Child:
-    return Child(["s2m", "tail", *map(str, args)])
+    return Child([*S2M, "tail", *map(str, args)])
 
 
 def test_tail_follows_until_the_writer_closes(ring_name: str, children: List[Child]) -> None:
@@ -666,12 +668,12 @@ def test_tail_count_and_no_follow(ring_name: str, children: List[Child]) -> None
     writer.send("go")
     assert writer.expect() == "written"
     dump = subprocess.run(
-        ["s2m", "tail", ring_name, "--no-follow"], capture_output=True, text=True, timeout=30
+        [*S2M, "tail", ring_name, "--no-follow"], capture_output=True, text=True, timeout=30
     )
     assert dump.returncode == 0, dump.stderr
     assert [json.loads(x)["seq"] for x in dump.stdout.splitlines()] == list(range(36, 100))
     first3 = subprocess.run(
-        ["s2m", "tail", "/" + ring_name, "--from-start", "-n", "3", "--decimals", "1"],
+        [*S2M, "tail", "/" + ring_name, "--from-start", "-n", "3", "--decimals", "1"],
         capture_output=True,
         text=True,
         timeout=30,
@@ -683,7 +685,7 @@ def test_tail_count_and_no_follow(ring_name: str, children: List[Child]) -> None
 
 
 def test_tail_errors_are_one_line(ring_name: str, children: List[Child]) -> None:
-    missing = subprocess.run(["s2m", "tail", ring_name], capture_output=True, text=True, timeout=30)
+    missing = subprocess.run([*S2M, "tail", ring_name], capture_output=True, text=True, timeout=30)
     assert missing.returncode == 2 and missing.stdout == ""
     assert missing.stderr.count("\n") == 1 and "does not exist" in missing.stderr
     # A writer killed mid-stream never closes the ring: tail must notice and not hang.

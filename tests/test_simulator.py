@@ -20,11 +20,13 @@ from firmware_bridge.resample import Flag
 from firmware_bridge.serial_source import SerialSource
 from firmware_bridge.simulator import FaultInjector, Faults, Unplug, parse_faults
 
+S2M = [sys.executable, "-m", "s2m_embedded.cli"]  # the `s2m` command, whatever PATH holds
+
 WALK = "opengo_walk_normal.txt"
 
 
 def start(*args: str, cli: bool = False) -> subprocess.Popen:
-    command = ["s2m", "simulate"] if cli else [sys.executable, "-m", "firmware_bridge.simulator"]
+    command = [*S2M, "simulate"] if cli else [sys.executable, "-m", "firmware_bridge.simulator"]
     return subprocess.Popen([*command, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -175,7 +177,7 @@ def test_stall_loses_one_sides_samples_without_a_reconnect() -> None:
     (["--synthetic", "1", "--speed", "-1"], "--speed"),
 ])
 def test_cli_errors_are_one_line(args: list, message: str) -> None:
-    result = subprocess.run(["s2m", "simulate", *args], capture_output=True, text=True, timeout=60)
+    result = subprocess.run([*S2M, "simulate", *args], capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], result.stderr
