@@ -18,6 +18,7 @@ COMMANDS = {
     "info": ("s2m_embedded.cmd_info", "describe a converted model bundle"),
     "bench": ("s2m_embedded.cmd_bench", "measure sampler speed at the authors' config"),
     "replay": ("s2m_embedded.cmd_replay", "reconstruct a recorded session into BVH/NPZ/JSONL"),
+    "batch": ("s2m_embedded.cmd_batch", "replay a whole corpus, locally or on a Dask cluster, with a summary"),
     "run": ("s2m_embedded.cmd_run", "live reconstruction from serial insoles"),
     "tail": ("s2m_embedded.cmd_tail", "print poses from a shared-memory ring as JSON lines"),
     "view": ("s2m_embedded.cmd_view", "play a pose file (.npz, .jsonl) in a web browser"),
