@@ -409,9 +409,14 @@ def _done_before(cfg: BatchConfig, task: Task, key: Dict[str, Any]) -> Optional[
     return row if isinstance(row, dict) else None
 
 
-def _remove_temporaries(outs: Sequence[Path]) -> None:
-    """Temporary files atomic_file left beside `outs` (a worker stopped hard)."""
+def _remove_unfinished(outs: Sequence[Path], since_ns: int) -> None:
+    """Outputs of a recording that did not finish: the temporary files atomic_file left beside
+    `outs` (a worker stopped hard), and outputs a worker completed during this run that the
+    summary cannot list (the run stopped before their row came back)."""
     for out in outs:
+        with contextlib.suppress(OSError):
+            if out.stat().st_mtime_ns >= since_ns:
+                out.unlink()
         if out.parent.is_dir():
             for tmp in out.parent.glob(f".{out.name}.*.partial"):
                 with contextlib.suppress(OSError):
@@ -439,6 +444,7 @@ def run_batch(inputs: Sequence[str], cfg: BatchConfig, err: TextIO = sys.stderr)
               "and these options: skipped", file=err)
     progress = CorpusProgress(len(todo), sum(tasks[i].size for i in todo), err, enabled=not cfg.quiet)
     interrupted = False
+    started_ns = time.time_ns() - 1_000_000  # file systems with coarse time stamps round down
 
     def finish(i: int, row: Dict[str, Any]) -> None:
         task = tasks[i]
@@ -479,7 +485,7 @@ def run_batch(inputs: Sequence[str], cfg: BatchConfig, err: TextIO = sys.stderr)
         progress.close()
         for i in todo:
             if i not in rows:
-                _remove_temporaries(output_paths(cfg.outdir, tasks[i].rel, cfg.formats))
+                _remove_unfinished(output_paths(cfg.outdir, tasks[i].rel, cfg.formats), started_ns)
                 rows[i] = {"recording": str(tasks[i].source), "status": "interrupted" if interrupted else "not run",
                            "model_sha256": sha, "options": cfg.options, "error": ""}
         ordered = [rows[i] for i in range(len(tasks))]
@@ -523,8 +529,9 @@ def _run_local(cfg: BatchConfig, tasks: List[Task], todo: List[int], sha: str, c
                     pending[_submit_local(ex, cfg, tasks[j], bundles)] = j
         ex.shutdown(wait=True)
     except BaseException:
+        # The pool has no way to stop running tasks: its processes get SIGTERM, which unwinds them.
+        procs = list((getattr(ex, "_processes", None) or {}).values())
         ex.shutdown(wait=False, cancel_futures=True)
-        procs = list(getattr(ex, "_processes", {}).values())  # the pool exposes no way to stop running tasks
         for p in procs:
             with contextlib.suppress(Exception):
                 p.terminate()
