@@ -144,8 +144,9 @@ def _insoles_distance(path: Path, kind: str) -> Tuple[Optional[float], Optional[
     if kind not in ("opengo", "session"):
         return None, None, "an .npz has no device-rate samples"
     from firmware_bridge.errors import BridgeError
+    from firmware_bridge.gait_report import analyse
 
-    from .cmd_gait import analyse, load_series
+    from .insole_gait import load_series
     try:
         report = analyse(load_series(path))
     except (BridgeError, S2MError) as e:
@@ -164,8 +165,8 @@ def replay_recording(model: Any, model_file: Path, source: Path, outputs: Sequen
                      options: Dict[str, Any]) -> Tuple[Dict[str, Any], Any]:
     """`s2m replay`'s work on one recording: (row of figures, the reconstructed Motion)."""
     from .cli_args import resolve_sampling
-    from .cmd_replay import _config
     from .contact import consistency
+    from .floor import FloorPlacement
     from .inputs import load_input
     from .metrics import compute_metrics
     from .outputs import event_records
@@ -174,7 +175,7 @@ def replay_recording(model: Any, model_file: Path, source: Path, outputs: Sequen
     from .sinks import ClipFiles
 
     t0 = time.monotonic()
-    data = load_input(source, options.get("gain"))
+    data = load_input(source, options.get("gain"), options.get("calibration"))
     args = argparse.Namespace(recording=str(source), model=str(model_file), threads=1, pace=0.0,
                               **{k: options.get(k) for k in ("steps", "sampler", "w", "seed")},
                               vertical_th=bool(options.get("vertical_th")), contact=options.get("contact", "on"))
@@ -186,9 +187,11 @@ def replay_recording(model: Any, model_file: Path, source: Path, outputs: Sequen
     events = event_records(data.events, frames.t_s, FPS) if data.events else None
     files = ClipFiles(list(outputs), config={}, skeleton=options.get("skeleton"), events=events)
 
+    floor = FloorPlacement()  # every output in the world frame of floor.py, as `s2m replay` writes it
+
     def on_poses(part: Motion, done: int) -> None:
         span = slice(part.start, part.start + len(part))
-        files.write(part, frames.t_s[span], frames.flags[span], frames.features[span])
+        files.write(floor.place(part), frames.t_s[span], frames.flags[span], frames.features[span])
 
     raw_parts: List[Motion] = []
     try:
@@ -198,9 +201,17 @@ def replay_recording(model: Any, model_file: Path, source: Path, outputs: Sequen
     except BaseException:
         files.abort()
         raise
+    motion = floor.place(motion)  # the offset the first window fixed
     metrics = compute_metrics(motion.global_joints, data.truth, FPS) if data.truth is not None else None
-    files.config = _config(args, model, model_file, data, int(motion.info["steps"]))
-    files.config["command"] = "s2m batch"
+    files.config = {
+        "command": "s2m batch", "version": __version__, "source": str(source), "source_kind": data.kind,
+        "model": str(model_file), "model_name": model.config.get("name"), "normalizer_id": model.normalizer.id,
+        "window": model.window, "diffusion_T": model.diffusion_steps, "steps": int(motion.info["steps"]),
+        "sampler": args.sampler, "w": args.w, "seed": args.seed, "vertical_th": bool(args.vertical_th),
+        "gain": data.gain, "calibration_s": data.calibration_s, "fps": FPS, "frames": F,
+        "dropped_frames": frames.dropped,
+        "held_frames": frames.held, "events": len(data.events), "contact": args.contact,
+    }  # what `s2m replay` records, so that either file says how it was made
     files.metrics = metrics
     written = files.close()
     if files.failed:

@@ -117,7 +117,7 @@ def test_two_local_workers_give_the_same_outputs_and_compare_reports_differences
     files = [str(corpus / "walk0.txt"), str(corpus / "day2" / "walk1.txt")]
     one, two = tmp_path / "one", tmp_path / "two"
     opts = {"steps": 2, "sampler": None, "w": None, "seed": None, "vertical_th": False, "contact": "on",
-            "gain": None, "skeleton": None}
+            "gain": None, "calibration": None, "skeleton": None}
     run_batch(files, BatchConfig(outdir=one, model=bundles["a"], options=opts, quiet=True))
     rows = run_batch(files, BatchConfig(outdir=two, model=bundles["a"], options=opts, jobs=2, quiet=True,
                                         compare=bundles["b"]))
@@ -169,7 +169,7 @@ def test_dask_local_cluster_same_outputs(tmp_path, corpus, bundles):
                                       reason="dask is missing: pip install -e .[cluster] (dask[distributed])")
     files = [str(corpus / "walk0.txt"), str(corpus / "day2" / "walk1.txt"), str(corpus / "day2" / "damaged.txt")]
     opts = {"steps": 2, "sampler": None, "w": None, "seed": None, "vertical_th": False, "contact": "on",
-            "gain": None, "skeleton": None}
+            "gain": None, "calibration": None, "skeleton": None}
     local = tmp_path / "local"
     run_batch(files[:2], BatchConfig(outdir=local, model=bundles["a"], options=opts, quiet=True))
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
