@@ -540,13 +540,18 @@ def _parse_chunk(path: Path, data: bytes, number: int, layout: _Layout, want_ext
 def _chunks(path: Path, layout: _Layout, end: Optional[int], want_extra: bool,
             stamp: Optional[Tuple[int, int]] = None) -> Iterator[_Chunk]:
     with _open(path) as f:
-        if stamp is not None and _stamp(f) != stamp:
+        if stamp is not None and not _unchanged(_stamp(f), stamp, end):
             raise BridgeError(f"{path}: the file changed after it was read: read it again")
         f.seek(layout.data_offset)
         for data, number in _data_blocks(path, f, layout.first_line, end):
             chunk = _parse_chunk(path, data, number, layout, want_extra)
             if chunk is not None:
                 yield chunk
+
+
+def _unchanged(now: Tuple[int, int], then: Tuple[int, int], end: Optional[int]) -> bool:
+    """The bytes read are still there: the same file, or (reading up to `end`) one that only grew."""
+    return now == then if end is None else now[0] >= end and then[0] >= end
 
 
 def _stamp(f: io.BufferedReader) -> Tuple[int, int]:

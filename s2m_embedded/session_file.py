@@ -294,7 +294,8 @@ def read_session_table(path: Union[str, Path]) -> Tuple[Recording, bool]:
     if not path.is_file():
         raise S2MError(f"{path}: no such recording")
     newline_end, has_end = _tail_state(path)
-    recording = _read_recording(path, cut_last_line=not newline_end)
+    # a file without its end line may still be growing: read the lines it had when first looked at
+    recording = _read_recording(path, cut_last_line=not newline_end or not has_end)
     if not is_session(recording.meta):
         raise S2MError(f"{path}: not an s2m session recording (no '# {FORMAT_KEY}:' header line)")
     version = recording.meta[FORMAT_KEY]

@@ -242,3 +242,15 @@ def test_events_are_bounded(recordings_dir: Path, tmp_path: Path) -> None:
     rec = read_opengo(path)
     assert len(rec.events) == MAX_EVENTS and rec.events_omitted == len(rows) - MAX_EVENTS
     assert rec.events[-1].value == MAX_EVENTS - 1
+
+
+def test_a_growing_file_is_read_up_to_where_it_was(recordings_dir: Path, tmp_path: Path) -> None:
+    meta, names, rows = split_export(recordings_dir / FAST)
+    path = write_export(tmp_path / "growing.txt", meta, names, rows[:500])
+    size = path.stat().st_size
+    upto, whole = read_opengo(path, trim=False, end_offset=size), read_opengo(path, trim=False)
+    with open(path, "a", encoding="utf-8") as f:
+        f.write("\t".join(rows[500]) + "\n")  # a session still writing its recording
+    assert len(upto.raw) == 500 and upto.t_last == float(rows[499][0])
+    with pytest.raises(BridgeError, match="growing.txt: the file changed after it was read"):
+        list(whole.samples())
