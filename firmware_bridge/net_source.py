@@ -26,7 +26,8 @@ are not text (undecodable), tokens that are not numbers (malformed), a wrong num
 side with some is not delivered; a side whose values are all NaN is simply absent at that tick),
 a timestamp that does not advance (stale). Bursts (many records arriving at once that span much
 more time: the network held them back) and silences (no record for SILENCE_S) are counted too;
-the samples of a burst are kept (their timestamps place them).
+the samples of a burst are kept (their timestamps place them). Arrival times of UDP datagrams are
+the kernel's (SO_TIMESTAMPNS on Linux), so this process being busy does not look like a burst.
 """
 from __future__ import annotations
 
@@ -36,6 +37,8 @@ import re
 import select
 import socket
 import statistics
+import struct
+import sys
 import threading
 import time
 from dataclasses import dataclass, field, fields
@@ -507,9 +510,13 @@ class NetSource:
     def _serve_udp(self) -> None:
         sock = self._sock
         sock.settimeout(READ_TIMEOUT_S)
+        stamped = _kernel_timestamps(sock)
         while not self._stop.is_set():
             try:
-                data = sock.recv(65536)
+                if stamped:
+                    data, ancillary, _, _ = sock.recvmsg(65536, socket.CMSG_SPACE(16))
+                else:
+                    data, ancillary = sock.recv(65536), []
             except socket.timeout:
                 self._quiet()
                 continue
@@ -517,7 +524,7 @@ class NetSource:
                 if self._stop.is_set():
                     return
                 raise
-            self._deliver(data)
+            self._deliver(data, _arrival(ancillary))
 
     def _serve_tcp(self) -> None:
         listener = self._sock
@@ -568,14 +575,16 @@ class NetSource:
                 skipping = False
             self._deliver(lines)
 
-    def _deliver(self, data: bytes) -> None:
+    def _deliver(self, data: bytes, arrival: Optional[float] = None) -> None:
+        """`arrival`: when the kernel received the datagram (s, any epoch), so that bursts are the
+        network's and not this process being busy; else now."""
         now = time.monotonic()
         with self._cond:
             if self._silent_since is not None:
                 self._stats.silent_s += now - self._silent_since
                 self._silent_since = None
             self._last_arrival = now
-            samples = self._stream.feed(data, now)
+            samples = self._stream.feed(data, now if arrival is None else arrival)
             for sample in samples:
                 if len(self._queue) >= self._max_queue:
                     self._queue.popleft()
@@ -595,6 +604,28 @@ class NetSource:
         with self._cond:
             self._failure = message
             self._cond.notify_all()
+
+
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+
+
+def _kernel_timestamps(sock: socket.socket) -> bool:
+    """Ask the kernel to stamp each datagram's arrival (Linux SO_TIMESTAMPNS); False where it cannot."""
+    if _SO_TIMESTAMPNS is None or not hasattr(sock, "recvmsg"):
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
+
+
+def _arrival(ancillary: List[Tuple[int, int, bytes]]) -> Optional[float]:
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= 16:
+            seconds, nanoseconds = struct.unpack("qq", data[:16])
+            return seconds + nanoseconds * 1e-9
+    return None
 
 
 def is_net_url(url: str) -> bool:

@@ -210,12 +210,15 @@ def test_fuzz_hostile_datagrams_are_counted_and_never_delivered() -> None:
             tx.sendto(data, src.address)
             if k % 200 == 0:
                 time.sleep(0.005)
-        # a burst: records spanning 400 ms sent at once, after a silence of 0.7 s
+        # a burst after a silence of 0.7 s: 400 ms of records at once (one datagram of 40 lines, as a
+        # forwarder that held them back would send)
         time.sleep(0.7)
+        burst = []
         for j in range(40):
             t_ms += 10.0
-            tx.sendto(record(t_ms, features(j), features(j)), src.address)
+            burst.append(record(t_ms, features(j), features(j)))
             good_t.append(t_ms)
+        tx.sendto(b"\n".join(burst), src.address)
         got = drain(src)
         stats = src.stats()
     assert stats.undecodable == expected["undecodable"]
