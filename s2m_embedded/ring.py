@@ -7,12 +7,13 @@ RING_FORMAT.md (next to this file) so that readers in other languages can be wri
 Torn records. A record is guarded by its sequence number written twice: `seq` before the
 payload and `seq_end` after it. A reader loads `seq_end`, then the payload, then `seq`, and
 keeps the record only if both equal the sequence number it wants: a writer that started to
-overwrite the slot has already changed `seq`. This relies on stores becoming visible in program
-order and loads not being reordered, which x86-64 (TSO) guarantees; CPython offers no memory
-fences, so on weakly ordered CPUs (ARMv8, the boards we target) a reordering is improbable
-(thousands of interpreter instructions separate the stores) but not excluded. Every record
-therefore also carries a CRC-32 of its bytes, which the reader checks: a torn record that slips
-past the markers is caught by the CRC and handled like an overwritten one.
+overwrite the slot has already changed `seq`. Those orders hold on x86-64 (TSO); CPython issues no
+memory fences, so on weakly ordered CPUs (ARMv8, the boards we target) stores and loads may be seen
+out of order. Correctness does not rest on them: a copy is returned only if its own `seq` field is
+the one wanted and its CRC-32 over `seq .. flags` matches, and a copy mixing two writes fails that
+check (so `verify_crc=False` is for x86-64 only); the markers only tell a pending record
+from an overwritten one (RING_FORMAT.md, "Memory ordering", lists each order and what breaking it
+costs).
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ import pytest
 
 from s2m_embedded import ring
 from s2m_embedded.errors import S2MError
-from s2m_embedded.ring import PoseReader, PoseWriter
+from s2m_embedded.ring import PoseReader, PoseRecord, PoseWriter
 
 S2M = [sys.executable, "-m", "s2m_embedded.cli"]  # the `s2m` command, whatever PATH holds
 
@@ -360,6 +360,72 @@ def test_damaged_record_is_never_returned(ring_name: str) -> None:
         raw.close()
         assert [x.seq for x in records] == [0, 1, 3, 4]
         assert r.corrupt == 1 and r.lost == 1 and r.gaps == ((2, 1),)
+
+
+# --- stores made visible out of order (what a weakly ordered CPU may show a reader) ----------
+# The writer's stores of one record, as byte ranges of its slot (-1: the header's write_count).
+_STORES = {"seq": (0, 8), "payload": (8, 296), "crc": (296, 300), "seq_end": (304, 312), "count": (-1, -1)}
+
+
+def _store(buf: memoryview, capacity: int, seq: int, image: bytes, which: str) -> None:
+    """Make one of record `seq`'s stores visible in the segment (image: the record's 320 bytes)."""
+    if which == "count":
+        buf[32:40] = struct.pack("<Q", seq + 1)
+        return
+    lo, hi = _STORES[which]
+    base = 64 + (seq % capacity) * 320
+    buf[base + lo : base + hi] = image[lo:hi]
+
+
+def _image(seq: int) -> bytes:
+    joints, root, t, flags = payload(np.array([seq]))
+    rec = np.zeros((), ring.RECORD_DTYPE)
+    rec["seq"], rec["t"], rec["joints"], rec["root"], rec["flags"], rec["seq_end"] = seq, t[0], joints[0], root[0], \
+        flags[0], seq
+    rec["crc"] = zlib.crc32(rec.tobytes()[: ring.CRC_SPAN])
+    return rec.tobytes()
+
+
+def test_a_reader_never_returns_a_record_whose_stores_it_saw_out_of_order(ring_name: str) -> None:
+    """Every order of one record's five stores (claim, payload, CRC, confirmation, count),
+    a read after each: no wrong record is ever returned, and each seq ends returned or counted lost."""
+    import itertools
+
+    capacity, first = 4, 6
+    orders = list(itertools.permutations(_STORES))
+    with PoseWriter(ring_name, capacity) as w, PoseReader(ring_name) as r:
+        _write(w, 0, first)  # every slot holds an older lap: what an out-of-order store mixes with
+        r.read()
+        lost_start = r.lost
+        raw = shared_memory.SharedMemory(name=ring_name)  # same process as the writer: stays registered
+        buf = raw.buf
+        got: List[PoseRecord] = []
+        outcome: Dict[Tuple[str, ...], str] = {}
+        try:
+            for k, order in enumerate(orders):
+                seq, image = first + k, _image(first + k)
+                lost_before = r.lost
+                for which in order:
+                    _store(buf, capacity, seq, image, which)
+                    got += r.read()
+                got += r.read()
+                outcome[order] = "lost" if r.lost > lost_before else "returned"
+        finally:
+            del buf
+            raw.close()
+        seqs, joints, root, t, flags = _arrays(got)
+        assert count_bad(seqs, joints, root, t, flags) == 0  # the CRC over seq..flags admits no mix
+        assert len(set(seqs.tolist())) == len(got)
+        lost = r.lost - lost_start
+        assert len(got) + lost == len(orders)  # every seq accounted for exactly once
+        print(f"{len(got)} of {len(orders)} store orders returned their record, {lost} counted lost")
+        in_order = ("seq", "payload", "crc", "seq_end", "count")
+        assert outcome[in_order] == "returned"
+        # The count published before anything else: the reader waits for the slot, loses nothing.
+        assert outcome[("count", "seq", "payload", "crc", "seq_end")] == "returned"
+        # The payload changed after its CRC and both markers were visible: rejected, counted lost.
+        late_payload = ("seq", "crc", "seq_end", "count", "payload")
+        assert outcome[late_payload] == "lost" and r.corrupt >= 1
 
 
 def test_names_with_and_without_leading_slash(ring_name: str) -> None:
