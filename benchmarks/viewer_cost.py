@@ -1,6 +1,6 @@
 """What the browser view and two network sinks cost a live session, in CPU.
 
-    python benchmarks/viewer_cost.py [--seconds 12] [--steps 10] [--rounds 3] [--input FILE.npz]
+    python benchmarks/viewer_cost.py [--seconds 12] [--steps N] [--rounds 3] [--input FILE.npz]
 
 The session: `s2m replay` of a synthetic walk (the `s2m demo` clip, or --input: an .npz with insole
 [F, 50]) at real time (`--pace 1`, 30 poses a second) into a ring, as a subprocess. Plain, and with
@@ -77,7 +77,9 @@ def sse_client(url: str, counts: Dict[str, int]) -> None:
 
 def session(recording: Path, steps: int, viewed: bool) -> Dict[str, float]:
     ring = f"s2m_viewer_cost_{os.getpid()}_{int(viewed)}"
-    args = [*CLI, "replay", str(recording), "--steps", str(steps), "--pace", "1", "--ring", ring, "--quiet"]
+    args = [*CLI, "replay", str(recording), "--pace", "1", "--ring", ring, "--quiet"]
+    if steps:
+        args += ["--steps", str(steps)]
     drains: List[Drain] = []
     if viewed:
         drains = [Drain(), Drain()]
@@ -115,7 +117,8 @@ def session(recording: Path, steps: int, viewed: bool) -> Dict[str, float]:
 def main(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=12.0, help="length of the synthetic walk (default 12)")
-    parser.add_argument("--steps", type=int, default=10, help="sampler steps per window (default 10)")
+    parser.add_argument("--steps", type=int, default=0,
+                        help="sampler steps per window (default: the bundle's, as s2m run uses them)")
     parser.add_argument("--rounds", type=int, default=3, help="plain/viewed pairs, alternating (default 3)")
     parser.add_argument("--input", help="an .npz with insole [F, 50] instead of the synthetic walk")
     args = parser.parse_args(argv)

@@ -13,7 +13,7 @@
                                 0-65 the joints' x, y, z (joint j at 3j..3j+2, metres), 66-68 root,
                                 69-72 contact L heel, L toe, R heel, R toe; the channel labels say so
 
-A window's poses come at once; each sink's own thread sends them paced at the pose rate (times
+A window's poses come at once; one thread sends every sink's poses paced at the pose rate (times
 `pace` for a paced replay; at once when pace is 0), so a consumer sees a steady stream, and the
 session never waits for the network. Its queue is bounded: when poses come faster than they can
 be sent the oldest are dropped and counted. A consumer that is not there costs a counter: a send
@@ -28,7 +28,7 @@ import socket
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, Deque, List, Tuple
+from typing import Any, Callable, Deque, List, Optional, Tuple
 
 import numpy as np
 
@@ -42,6 +42,7 @@ from .skeleton import JOINT_NAMES
 
 QUEUE_S = 10.0  # seconds of poses a sink holds before its oldest are dropped
 CATCH_UP_S = 2.0  # a backlog longer than this is sent at once instead of paced
+SLACK_S = 0.005  # a pose due this soon goes now: the sinks' sends share one wake-up
 LSL_CHANNELS = 73
 JSON_DECIMALS = 5  # as `s2m tail`'s default
 
@@ -62,57 +63,103 @@ def parse_publish(spec: str) -> Tuple[str, Any]:
     return scheme, (host, int(port))
 
 
+class _Pacer(threading.Thread):
+    """The one sender thread of every network sink in the process: each pose period it sends each
+    sink's next pose that is due (one wake-up a period for all sinks, not one per sink)."""
+
+    def __init__(self) -> None:
+        super().__init__(name="s2m-net-sinks", daemon=True)
+        self.cond = threading.Condition()
+        self.sinks: List[PacedSink] = []
+
+    def run(self) -> None:
+        while True:
+            ready: List[Tuple[PacedSink, Any]] = []
+            with self.cond:
+                now = time.monotonic()
+                wait = 0.5
+                for sink in self.sinks:
+                    if not sink._queue:
+                        continue
+                    if sink._take_due(now):
+                        ready.append((sink, sink._queue.popleft()))
+                    else:
+                        wait = min(wait, sink._due - now)
+                if not ready:
+                    self.cond.wait(max(0.0, wait))
+                    continue
+            for sink, item in ready:  # the sends outside the lock: write() never waits for the network
+                sink._deliver(item)
+            with self.cond:
+                self.cond.notify_all()  # a closing sink waits for its queue to empty
+
+
+_PACER: Optional[_Pacer] = None
+_PACER_LOCK = threading.Lock()
+
+
+def _pacer() -> _Pacer:
+    global _PACER
+    with _PACER_LOCK:
+        if _PACER is None or not _PACER.is_alive():
+            _PACER = _Pacer()
+            _PACER.start()
+        return _PACER
+
+
 class PacedSink:
-    """The queue, the sender thread and the counters every network sink shares."""
+    """The queue, the pacing and the counters every network sink shares (sent by one thread, _Pacer)."""
 
     label = "net"
 
     def __init__(self, *, fps: float = FPS, pace: float = 1.0) -> None:
         self.fps = float(fps)
         self.pace = float(pace)
-        self._queue: Deque[Tuple[int, float, int, np.ndarray, np.ndarray]] = collections.deque()
+        self._queue: Deque[Any] = collections.deque()  # each pose, encoded for _send
         self._limit = max(64, int(QUEUE_S * self.fps))
-        self._cond = threading.Condition()
-        self._stop = False
-        self._draining = False
+        self._due = 0.0  # when the next pose may go
         self.sent = 0  # poses sent
         self.lost = 0  # poses not sent: dropped from a full queue, or the send failed
         self.errors: collections.Counter = collections.Counter()  # errno name -> count
-        self._seq = 0
         self._status_mark = (time.monotonic(), 0)
-        self._thread = threading.Thread(target=self._run, name=f"s2m-{self.label}", daemon=True)
-        self._thread.start()
+        self._pacer = _pacer()
+        with self._pacer.cond:
+            self._pacer.sinks.append(self)
 
     # -- the pose-sink interface -------------------------------------------------------------
     def write(self, poses: Motion, t: np.ndarray, flags: np.ndarray, insole: np.ndarray) -> None:
-        joints = np.asarray(poses.global_joints, np.float32)
-        root = np.asarray(poses.root, np.float32)
+        if not len(poses):
+            return
         flags = np.asarray(flags, np.uint32) | contact_flags(poses)  # the contact stage's state, when it ran
-        with self._cond:
-            for k in range(len(joints)):
+        # Encoded here, a window at a time: numpy's per-call costs are paid once per window, not per pose.
+        encoded = self._encode(poses.start, np.asarray(t, np.float64), flags,
+                               np.asarray(poses.global_joints, np.float32), np.asarray(poses.root, np.float32))
+        with self._pacer.cond:
+            for item in encoded:
                 if len(self._queue) >= self._limit:
                     self._queue.popleft()
                     self.lost += 1
-                self._queue.append((poses.start + k, float(t[k]), int(flags[k]), joints[k], root[k]))
-            self._cond.notify()
+                self._queue.append(item)
+            self._pacer.cond.notify_all()
 
     def flush(self) -> None:
         pass
 
     def close(self) -> List[Path]:
-        """Send what is queued (paced, at most a few seconds), then stop."""
-        with self._cond:
-            self._draining = True
-            self._cond.notify()
-        self._thread.join(timeout=CATCH_UP_S + 3.0)
+        """Send what is queued (paced, at most a few seconds more), then stop."""
+        deadline = time.monotonic() + CATCH_UP_S + 3.0
+        with self._pacer.cond:
+            while self._queue and time.monotonic() < deadline:
+                self._pacer.cond.wait(0.1)
         self.abort()
         return []
 
     def abort(self) -> None:
-        with self._cond:
-            self._stop = True
-            self._cond.notify()
-        self._thread.join(timeout=2.0)
+        with self._pacer.cond:
+            if self in self._pacer.sinks:
+                self._pacer.sinks.remove(self)
+            self.lost += len(self._queue)
+            self._queue.clear()
         self._close_transport()
 
     # -- counters ----------------------------------------------------------------------------
@@ -131,33 +178,33 @@ class PacedSink:
         return f"{self.label}: sent {self.sent} poses, lost {self.lost}" + (
             " (" + ", ".join(f"{k} {v}" for k, v in self.errors.most_common()) + ")" if self.errors else "")
 
-    # -- the sender thread -------------------------------------------------------------------
-    def _run(self) -> None:
-        due = time.monotonic()
-        while True:
-            with self._cond:
-                while not self._queue and not self._stop and not self._draining:
-                    self._cond.wait(0.5)
-                if self._stop or (self._draining and not self._queue):
-                    return
-                item = self._queue.popleft()
-                backlog = len(self._queue)
-            if self.pace > 0:
-                period = 1.0 / (self.fps * self.pace)
-                now = time.monotonic()
-                due = max(due + period, now - period)  # a sink that was idle starts at once
-                if backlog * period < CATCH_UP_S and due > now:
-                    time.sleep(due - now)
-                else:
-                    due = now
-            try:
-                self._send(*item)
-                self.sent += 1
-            except OSError as e:
-                self.lost += 1
-                self.errors[errno.errorcode.get(e.errno or 0, type(e).__name__)] += 1
+    # -- called by the pacer -----------------------------------------------------------------
+    def _take_due(self, now: float) -> bool:
+        """Whether the next pose goes now (under the pacer's lock); moves the clock on if so."""
+        if self.pace <= 0:
+            return True
+        period = 1.0 / (self.fps * self.pace)
+        if self._due < now - period:
+            self._due = now  # idle until now: start at once
+        if self._due <= now + SLACK_S or len(self._queue) * period > CATCH_UP_S:  # far behind: catch up unpaced
+            self._due = max(self._due, now - period) + period
+            return True
+        return False
 
-    def _send(self, seq: int, t: float, flags: int, joints: np.ndarray, root: np.ndarray) -> None:
+    def _deliver(self, item: Any) -> None:
+        try:
+            self._send(item)
+            self.sent += 1
+        except OSError as e:
+            self.lost += 1
+            self.errors[errno.errorcode.get(e.errno or 0, type(e).__name__)] += 1
+
+    def _encode(self, start: int, t: np.ndarray, flags: np.ndarray, joints: np.ndarray,
+                root: np.ndarray) -> List[Any]:
+        """One item per pose for _send (joints [n, 22, 3], root [n, 3])."""
+        raise NotImplementedError
+
+    def _send(self, item: Any) -> None:
         raise NotImplementedError
 
     def _close_transport(self) -> None:
@@ -180,8 +227,8 @@ class _Datagrams(PacedSink):
 
     scheme = "udp"
 
-    def _emit(self, datagrams: List[bytes]) -> None:
-        for d in datagrams:
+    def _send(self, item: List[bytes]) -> None:
+        for d in item:
             self.sock.sendto(d, self.address)
 
     def _close_transport(self) -> None:
@@ -193,10 +240,11 @@ class UdpJsonSink(_Datagrams):
 
     scheme = "udp"
 
-    def _send(self, seq: int, t: float, flags: int, joints: np.ndarray, root: np.ndarray) -> None:
-        batch = PoseBatch(np.array([seq], np.uint64), np.array([t]), joints[None], root[None],
-                          np.array([flags], np.uint32), 0, ())
-        self._emit([format_lines(batch, JSON_DECIMALS)[0].encode("utf-8")])
+    def _encode(self, start: int, t: np.ndarray, flags: np.ndarray, joints: np.ndarray,
+                root: np.ndarray) -> List[Any]:
+        seqs = np.arange(start, start + len(joints), dtype=np.uint64)
+        batch = PoseBatch(seqs, t, joints, root, flags, 0, ())
+        return [[line.encode("utf-8")] for line in format_lines(batch, JSON_DECIMALS)]
 
 
 def contact_bits(flags: int) -> List[int]:
@@ -210,13 +258,16 @@ class OscSink(_Datagrams):
 
     scheme = "osc"
 
-    def _send(self, seq: int, t: float, flags: int, joints: np.ndarray, root: np.ndarray) -> None:
-        self._emit([
-            osc.message("/s2m/frame", [int(seq) & 0x7FFFFFFF, float(t), int(flags) & 0x7FFFFFFF]),
-            osc.floats("/s2m/joints", joints.reshape(-1).tolist()),
-            osc.floats("/s2m/root", root.tolist()),
-            osc.message("/s2m/contact", contact_bits(int(flags))),
-        ])
+    def _encode(self, start: int, t: np.ndarray, flags: np.ndarray, joints: np.ndarray,
+                root: np.ndarray) -> List[Any]:
+        rows = joints.reshape(len(joints), -1).tolist()
+        roots = root.tolist()
+        out = []
+        for k, (f, tk) in enumerate(zip(flags.tolist(), t.tolist())):
+            out.append([osc.message("/s2m/frame", [(start + k) & 0x7FFFFFFF, float(tk), f & 0x7FFFFFFF]),
+                        osc.floats("/s2m/joints", rows[k]), osc.floats("/s2m/root", roots[k]),
+                        osc.message("/s2m/contact", contact_bits(f))])
+        return out
 
 
 def lsl_channel_labels() -> List[str]:
@@ -246,9 +297,13 @@ class LslSink(PacedSink):
         self.label = f"lsl:{name}"
         super().__init__(**kw)
 
-    def _send(self, seq: int, t: float, flags: int, joints: np.ndarray, root: np.ndarray) -> None:
-        sample = joints.reshape(-1).tolist() + root.tolist() + [float(b) for b in contact_bits(flags)[:4]]
-        self.outlet.push_sample(sample)
+    def _encode(self, start: int, t: np.ndarray, flags: np.ndarray, joints: np.ndarray,
+                root: np.ndarray) -> List[Any]:
+        rows = np.concatenate([joints.reshape(len(joints), -1), root], 1).tolist()
+        return [row + [float(b) for b in contact_bits(f)[:4]] for row, f in zip(rows, flags.tolist())]
+
+    def _send(self, item: List[float]) -> None:
+        self.outlet.push_sample(item)
 
     def _close_transport(self) -> None:
         self.outlet = None

@@ -225,7 +225,7 @@ def test_live_feed_serves_every_browser_and_a_stalled_one_slows_nothing() -> Non
             got = results[k]
             assert [g["seq"] for g in got] == list(range(n)), k  # every pose, in order
             pose = got[1549]
-            np.testing.assert_allclose(np.reshape(pose["j"], (22, 3)), last_j, atol=6e-5)
+            np.testing.assert_allclose(np.reshape(pose["j"], (22, 3)), last_j, atol=6e-4)  # mm
             np.testing.assert_allclose(pose["p"], last_p, atol=6e-3)
             assert pose["c"] == [(int(last_f) >> (FLAG_CONTACT_SHIFT + i)) & 1 for i in range(4)]
         deadline = time.monotonic() + 10

@@ -97,6 +97,7 @@ def test_live_session_in_chromium_with_network_sinks(tmp_path: Path) -> None:
     name = f"s2m_test_live_view_{os.getpid()}"
     udp, oscs = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
     for s in (udp, oscs):
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)  # a catch-up burst must not overflow it
         s.bind(("127.0.0.1", 0))
     got: Dict[str, List[bytes]] = {"udp": [], "osc": []}
     stop = threading.Event()

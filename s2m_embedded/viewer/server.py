@@ -44,6 +44,7 @@ TAP_FRAMES = 4096  # frames of pressure the tap keeps for the ring reader
 # The insole drawn under each foot: length, width, and its centre ahead of the ankle (metres).
 INSOLE = {"length_m": 0.26, "width_m": 0.10, "centre_m": 0.07}
 END = None  # queued after the last pose: the stream is over
+JOINT_DECIMALS = 3  # millimetres: what a browser can show
 
 
 def parse_address(text: str, option: str) -> Tuple[str, int]:
@@ -126,7 +127,7 @@ class LiveFeed(threading.Thread):
     """Reads the ring as one more consumer and hands each new pose to every browser's queue."""
 
     def __init__(self, ring: str, *, tap: Optional[PressureTap] = None, wait_s: float = 30.0,
-                 poll_s: float = 0.01, client_queue: int = CLIENT_QUEUE) -> None:
+                 poll_s: float = 1 / 30, client_queue: int = CLIENT_QUEUE) -> None:
         super().__init__(name="s2m-view-feed", daemon=True)
         self.ring, self.tap, self.wait_s, self.poll_s = ring, tap, wait_s, poll_s
         self.client_queue = client_queue
@@ -160,15 +161,16 @@ class LiveFeed(threading.Thread):
         try:
             with PoseReader(self.ring, start="oldest", wait=self.wait_s) as reader:
                 while not self.stop.is_set():
+                    if reader.written <= reader.position:  # the cheap look first: most polls find nothing
+                        if reader.eof:
+                            break
+                        self.stop.wait(self.poll_s)
+                        continue
                     batch = reader.read_batch(512)
                     self.lost = reader.lost
                     if len(batch.seq):
                         self._broadcast(self._poses(batch))
                         self.poses += len(batch.seq)
-                    elif reader.eof:
-                        break
-                    else:
-                        self.stop.wait(self.poll_s)
         except S2MError as e:
             self.error = str(e)
         finally:
@@ -176,15 +178,17 @@ class LiveFeed(threading.Thread):
                 self.ended = True
             self._broadcast([END])
 
-    def _poses(self, batch: Any) -> List[Dict[str, Any]]:
-        joints = np.round(batch.joints.astype(np.float64), 4).reshape(len(batch.seq), 66).tolist()
+    def _poses(self, batch: Any) -> List[str]:
+        """Each pose as its JSON text, encoded once for every browser."""
+        joints = np.round(batch.joints.astype(np.float64), JOINT_DECIMALS).reshape(len(batch.seq), 66).tolist()
         contact = contact_from_flags(batch.flags).tolist()
         staged = bool((batch.flags >> np.uint32(3)).any())
         out = []
-        for k, seq in enumerate(batch.seq.tolist()):
-            out.append({"seq": seq, "t": round(float(batch.t[k]), 4), "flags": int(batch.flags[k]), "j": joints[k],
-                        "c": contact[k] if staged else None,
-                        "p": self.tap.get(seq) if self.tap is not None else None})
+        for k, (seq, t, flags) in enumerate(zip(batch.seq.tolist(), batch.t.tolist(), batch.flags.tolist())):
+            out.append(json.dumps({"seq": seq, "t": round(t, 4), "flags": flags, "j": joints[k],
+                                   "c": contact[k] if staged else None,
+                                   "p": self.tap.get(seq) if self.tap is not None else None},
+                                  separators=(",", ":"), allow_nan=False))
         return out
 
 
@@ -293,8 +297,7 @@ def _handler_for(viewer: ViewerServer) -> type:
                     items = q.take(timeout=0.5)
                     poses = [i for i in items if i is not END]
                     if poses:
-                        data = json.dumps({"poses": poses, "dropped": q.dropped, "lost": feed.lost},
-                                          separators=(",", ":"), allow_nan=False)
+                        data = f'{{"poses":[{",".join(poses)}],"dropped":{q.dropped},"lost":{feed.lost}}}'
                         self.wfile.write(b"data: " + data.encode("utf-8") + b"\n\n")
                         last = time.monotonic()
                     if END in items:
