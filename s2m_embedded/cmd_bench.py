@@ -24,7 +24,7 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from . import bundle
+from . import blas, bundle
 from .errors import S2MError
 from .kernels import available_cores, check_threads
 from .model import load_model
@@ -116,7 +116,9 @@ def run(args: argparse.Namespace) -> int:
     _time_window(model, 3, c, 2)  # warm-up: thread pool, BLAS buffers
     res: Dict[str, Any] = {"config": {k: cfg[k] for k in bundle.REQUIRED_CONFIG}, "threads": threads}
     print(f"s2m bench: d={cfg['hidden_dim']} layers={cfg['num_layers']} W={W} T={cfg['diffusion_T']}, "
-          f"{threads} threads, numpy {np.__version__}", flush=True)
+          f"{threads} threads, numpy {np.__version__}, BLAS {blas.LOADED.vendor} ({blas.LOADED.threading})", flush=True)
+    if blas.warning():
+        print(blas.warning(), flush=True)
     n = int(round(args.offline_seconds * 30))
     n = W + ((n - W) // (W // 2)) * (W // 2)  # same frames as the torch loop (which needs the hop grid)
     raw = (model.normalizer.insoles_mean + model.normalizer.insoles_std

@@ -1,4 +1,5 @@
-"""`s2m info BUNDLE`: what a converted bundle holds and where it came from."""
+"""`s2m info BUNDLE`: what a converted bundle holds and where it came from.
+`s2m info --system`: the BLAS NumPy loaded (library, vendor, threading, controllable) and the cores."""
 from __future__ import annotations
 
 import argparse
@@ -7,14 +8,46 @@ import json
 from pathlib import Path
 
 from . import bundle
+from .errors import S2MError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("bundle", help="a .s2m.npz written by s2m-convert")
-    p.add_argument("--json", action="store_true", help="print the manifest summary as JSON")
+    p.add_argument("bundle", nargs="?", help="a .s2m.npz written by s2m-convert")
+    p.add_argument("--system", action="store_true",
+                   help="describe this machine instead: NumPy's BLAS (library, threading, controllable) and cores")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def system_summary() -> dict:
+    from . import blas
+    from .kernels import available_cores, default_threads
+
+    return {"blas": blas.describe(), "cores_available": available_cores(), "cores_used": default_threads(),
+            "workers_possible": blas.oversubscription_safe(), "warning": blas.warning()}
+
+
+def run_system(as_json: bool) -> int:
+    s = system_summary()
+    if as_json:
+        print(json.dumps(s, indent=1))
+        return 0
+    b = s["blas"]
+    print(f"numpy {b['numpy']}, BLAS {b['vendor']} ({b['threading']}): {b['library'] or 'no BLAS library found'}")
+    control = f"thread count controllable (now {b['threads']})" if b["controllable"] else \
+        "thread count not controllable"
+    print(f"  {control}; {'single-threaded: ' if b['threading'] == 'single-threaded' else ''}"
+          f"worker processes {'can' if s['workers_possible'] else 'cannot'} share the cores without oversubscribing")
+    print(f"  cores available {s['cores_available']}, used {s['cores_used']} (S2M_THREADS or --threads to change)")
+    if s["warning"]:
+        print(s["warning"])
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.system:
+        return run_system(args.json)
+    if args.bundle is None:
+        raise S2MError("give a bundle (.s2m.npz) or --system")
     path = Path(args.bundle)
     manifest, arrays = bundle.read(path)
     data = path.read_bytes()

@@ -40,7 +40,7 @@ from firmware_bridge.frames import FramePipeline
 from firmware_bridge.imu_frame import DEFAULT_CALIBRATION_S, DEFAULT_GAIN
 from firmware_bridge.sources import SampleSource, SourceOptions, check_source, open_source, source_kind
 
-from . import __version__, network
+from . import __version__, blas, network
 from .cli_args import (
     add_gain_argument,
     add_model_arguments,
@@ -157,6 +157,8 @@ def run(args: argparse.Namespace) -> int:
     spec = _source_spec(args)
     check_source(spec, _source_options(args))
     model_file = model_path(args.model)
+    if blas.warning():
+        print(blas.warning(), file=sys.stderr, flush=True)
     model = load_model(model_file, threads=args.threads)
     resolve_sampling(args, model)
     _warm_up(model)
