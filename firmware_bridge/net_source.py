@@ -57,9 +57,8 @@ from .serial_source import DEFAULT_QUEUE, RESET_BACKSTEP_US, ClockMapper, Serial
 MAX_RECORD_BYTES = 8192  # 51 numbers take about 500 bytes
 MAX_JUMP_S = 5.0  # a timestamp this far ahead of the last one is a clock jump, not lost records
 SILENCE_S = 0.5  # no record for this long counts as a silence
-BURST_RECORDS = 16  # this many records within BURST_WALL_S spanning over BURST_SPAN_S: a burst
-BURST_WALL_S = 0.005
-BURST_SPAN_S = 0.25
+BURST_WALL_S = 0.005  # records arriving within this of each other whose timestamps span more than
+BURST_SPAN_S = 0.25  # this are a burst (the network held them back and let them go at once)
 READ_TIMEOUT_S = 0.05  # how long a read waits: the stop/close latency
 RECV_BUFFER = 4 << 20  # socket receive buffer: seconds of stream while the consumer is busy
 MAX_TIME_US = 2.0 ** 53  # timestamps beyond this (285 years) are refused
@@ -235,7 +234,7 @@ class _Stream:
         self._tick = 0
         self._last_tick: Dict[str, Optional[int]] = {s: None for s in SIDES}
         self._pending: Dict[str, str] = {}  # side -> why its next sample follows a gap
-        self._arrivals: Deque[Tuple[float, float]] = collections.deque(maxlen=BURST_RECORDS)
+        self._cluster: Optional[Tuple[float, float]] = None  # (arrival s, timestamp µs) of its first record
         self._in_burst = False
         self.gaps: Deque[SerialGap] = collections.deque(maxlen=MAX_GAPS)
         self.url = ""
@@ -359,14 +358,12 @@ class _Stream:
         return out
 
     def _note_burst(self, now: float, t_us: float) -> None:
-        self._arrivals.append((now, t_us))
-        if len(self._arrivals) < BURST_RECORDS:
+        if self._cluster is None or now - self._cluster[0] >= BURST_WALL_S:
+            self._cluster, self._in_burst = (now, t_us), False
             return
-        wall0, t0 = self._arrivals[0]
-        bursting = now - wall0 < BURST_WALL_S and t_us - t0 > BURST_SPAN_S * 1e6
-        if bursting and not self._in_burst:
+        if not self._in_burst and t_us - self._cluster[1] > BURST_SPAN_S * 1e6:
             self.stats.bursts += 1
-        self._in_burst = bursting
+            self._in_burst = True
 
     def lost_connection(self) -> None:
         """A TCP peer went away: the next sample of each side follows a gap."""

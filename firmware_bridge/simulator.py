@@ -297,8 +297,10 @@ class SampleFeed:
         return self.nonempty
 
 
-def load_samples(recording: Optional[str], synthetic_s: Optional[float], seed: int) -> SampleFeed:
-    """The samples to replay, in time order: a recording file, or a synthetic walk."""
+def load_samples(recording: Optional[str], synthetic_s: Optional[float], seed: int, trim: bool = True) -> SampleFeed:
+    """The samples to replay, in time order: a recording file, or a synthetic walk. `trim`: a
+    recording's rows before the first and after the last with both insoles are left out (the
+    serial device's behaviour); the network stream sends every row, as `s2m replay` reads it."""
     if synthetic_s is not None:
         from . import synthetic
 
@@ -313,7 +315,7 @@ def load_samples(recording: Optional[str], synthetic_s: Optional[float], seed: i
         raise BridgeError("simulate: give a RECORDING file (Moticon OpenGo export) or --synthetic SECONDS")
     from .opengo import read_opengo
 
-    rec = read_opengo(recording)
+    rec = read_opengo(recording, trim=trim)
     return SampleFeed(rec.samples, int(round(rec.t_first * 1e6)), int(round(rec.t_last * 1e6)),
                       int(round(1e6 / rec.rate_hz)))
 
@@ -495,7 +497,7 @@ def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.speed) and args.speed >= 0):
         raise BridgeError(f"--speed must be >= 0 (0 = as fast as possible), got {args.speed}")
     faults = parse_faults(args.faults)
-    samples = load_samples(args.recording, args.synthetic, args.seed)
+    samples = load_samples(args.recording, args.synthetic, args.seed, trim=not args.udp)
     if not samples:
         raise BridgeError(f"simulate: {args.recording or 'synthetic walk'} holds no samples to replay")
     if args.udp:

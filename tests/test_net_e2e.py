@@ -129,7 +129,7 @@ def test_source_arguments_are_checked_in_one_line(tmp_path: Path) -> None:
             (["--source", "udp://127.0.0.1:0", "--columns", str(columns)], "lacks 49 of the 50 insole values"),
         ]
         for args, words in cases:
-            result = subprocess.run([*CLI, "run", *args, "--duration", "1"], capture_output=True, text=True,
-                                    timeout=60, cwd=REPO)
+            result = subprocess.run([*CLI, "run", *args, "--duration", "1", "--discard"], capture_output=True,
+                                    text=True, timeout=60, cwd=REPO)
             lines = result.stderr.strip().splitlines()
             assert result.returncode == 2 and len(lines) == 1 and words in lines[0], (args, result.stderr)

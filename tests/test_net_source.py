@@ -57,12 +57,14 @@ def test_simulate_udp_subprocess_delivers_the_recordings_samples(recordings_dir:
         assert proc.returncode == 0, proc.stderr
         got = drain(src)
         stats = src.stats()
-    expected = list(read_opengo(recordings_dir / WALK).samples())
-    assert "sent 1695 records" in proc.stderr
+    rec = read_opengo(recordings_dir / WALK, trim=False)  # the stream sends every row, as replay reads it
+    expected = list(rec.samples())
+    assert f"sent {len(rec)} records" in proc.stderr
     assert same_samples(got, expected)  # values, µs times and the tick counter of the export
-    assert stats.records == 1695 and stats.rejected_records == 0 and stats.nonfinite == 0
+    assert stats.records == len(rec) == 1750 and stats.rejected_records == 0 and stats.nonfinite == 0
     # the export's missing cells are sides absent at a tick; its skipped tick (16.43 s) is a drop of both
-    assert stats.absent == {"L": 13, "R": 8} and stats.drops == 13 + 8 + 2
+    # the left insole starts 0.5 s late, the right one stops 0.05 s early: absent, not lost
+    assert stats.absent == {"L": 50 + 13, "R": 5 + 8} and stats.drops == 13 + 8 + 2
     assert "malformed" not in stats.note() and "nonfinite" not in stats.note()
 
 
