@@ -137,10 +137,14 @@ def main(argv: Optional[List[str]] = None) -> int:
     cpu_plain = float(np.median([r["cpu"] for r in plain]))
     cpu_viewed = float(np.median([r["cpu"] for r in viewed]))
     stream_s = plain[0]["poses"] / 30.0
-    extra = cpu_viewed - cpu_plain
+    # each round's pair ran back to back: the median of the pairs' differences resists a machine
+    # whose load drifts between rounds better than the difference of the medians
+    pairs = [v["cpu"] - p["cpu"] for p, v in zip(plain, viewed)]
+    extra = float(np.median(pairs))
     share = extra / cpu_plain
-    print(f"median CPU: plain {cpu_plain:.2f} s, viewed {cpu_viewed:.2f} s ({stream_s:.1f} s of poses at 30 Hz)")
-    print(f"extra: {extra:+.2f} s = {100 * share:+.1f} % of the plain session "
+    print(f"median CPU: plain {cpu_plain:.2f} s, viewed {cpu_viewed:.2f} s ({stream_s:.1f} s of poses at 30 Hz); "
+          f"per-round differences {', '.join(f'{d:+.2f}' for d in pairs)} s")
+    print(f"extra (median of the rounds' differences): {extra:+.2f} s = {100 * share:+.1f} % of the plain session "
           f"({1000 * extra / stream_s:+.1f} ms of CPU per second of poses); target <= {100 * TARGET:.0f} %: "
           f"{'met' if share <= TARGET else 'NOT met'}")
     return 0

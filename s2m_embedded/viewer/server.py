@@ -45,6 +45,7 @@ TAP_FRAMES = 4096  # frames of pressure the tap keeps for the ring reader
 INSOLE = {"length_m": 0.26, "width_m": 0.10, "centre_m": 0.07}
 END = None  # queued after the last pose: the stream is over
 JOINT_DECIMALS = 3  # millimetres: what a browser can show
+EOF_CHECK_POLLS = 8  # idle polls between looks at the ring's closed flag
 
 
 def parse_address(text: str, option: str) -> Tuple[str, int]:
@@ -160,12 +161,15 @@ class LiveFeed(threading.Thread):
     def run(self) -> None:
         try:
             with PoseReader(self.ring, start="oldest", wait=self.wait_s) as reader:
+                idle = 0
                 while not self.stop.is_set():
                     if reader.written <= reader.position:  # the cheap look first: most polls find nothing
-                        if reader.eof:
+                        idle += 1
+                        if idle % EOF_CHECK_POLLS == 0 and reader.eof:  # closed: looked at a few times a second
                             break
                         self.stop.wait(self.poll_s)
                         continue
+                    idle = 0
                     batch = reader.read_batch(512)
                     self.lost = reader.lost
                     if len(batch.seq):
