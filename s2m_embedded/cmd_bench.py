@@ -186,9 +186,10 @@ def run(args: argparse.Namespace) -> int:
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     res["peak_rss_mb"] = rss_mb
     line = f"  peak RSS {rss_mb:.0f} MB"
-    if model.workers is not None:  # their own peaks; pages shared with this process count in both
-        workers = model.workers.child_rss_mb()
-        pss = sum(_pss_mb(pid) for pid in [os.getpid(), *(c.pid for c in model.workers.children)])
+    workers_pool = model.execution.workers
+    if workers_pool is not None:  # their own peaks; pages shared with this process count in both
+        workers = workers_pool.child_rss_mb()
+        pss = sum(_pss_mb(pid) for pid in [os.getpid(), *(c.pid for c in workers_pool.children)])
         res["worker_peak_rss_mb"], res["pss_all_processes_mb"] = workers, pss
         line += (f" (worker processes: {', '.join(f'{w:.0f}' for w in workers)} MB peak RSS each, counting the pages "
                  f"they share with this one; all processes together now {pss:.0f} MB proportional set size)")

@@ -1,18 +1,24 @@
-"""Elementwise kernels of the transformer: exact GELU, LayerNorm, softmax.
+"""Elementwise kernels of the transformer: exact GELU, LayerNorm, softmax, and attention.
 
 A naive NumPy transformer at Step2Motion's size spends more time here than in matrix products:
-every NumPy operation is a pass over memory and a temporary. These kernels work in place on
-float32 buffers supplied by the caller. Several cores run them on their own share of the token
-rows (model.py, workers.py), so the elementwise work is split like the matrix products.
+every NumPy operation is a pass over memory and a temporary. The kernels with a trailing
+underscore work in place on float32 buffers supplied by the caller; `gelu`, `standardize`,
+`standardize_folded` and `attend` below them are what model.py calls, with per-thread buffers.
+Several cores run them on their own share of the token rows (parallel/), so the elementwise work
+is split like the matrix products.
 """
 from __future__ import annotations
 
 import math
 import os
+import threading
+from typing import Tuple
 
 import numpy as np
 
 from .errors import S2MError
+
+F32 = np.float32
 
 LN_EPS = 1e-5  # torch.nn.LayerNorm default, used by every norm of the authors' networks
 # The exponentials are powers of two: NumPy's float32 exp2 takes half the time of its exp
@@ -156,6 +162,84 @@ def dot_bound(q: np.ndarray, k: np.ndarray) -> float:
     qq = np.einsum("...i,...i->...", q, q).max()
     kk = np.einsum("...i,...i->...", k, k).max()
     return float(np.sqrt(qq) * np.sqrt(kk))
+
+
+def folded_weights(w_t: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[in, out] weights and [out] bias of a linear after a LayerNorm -> [in + 2, out]: W, the
+    column sums 1^T W (which centre the input: standardize_folded_), and b."""
+    w64 = w_t.astype(np.float64)
+    return np.ascontiguousarray(np.vstack([w_t, w64.sum(axis=0)[None], b[None]]), F32)
+
+
+# ---- what the model calls: the kernels above on per-thread buffers ------------------------
+_workspace = threading.local()
+
+
+def _scratch(shape: Tuple[int, ...], tag: str, ones_column: bool = False) -> np.ndarray:
+    """A per-thread float32 buffer reused across steps: fresh large arrays cost page faults.
+
+    ones_column: its last column is 1 (set once, never written by the callers): a matrix
+    product of it with weights that carry the bias as their last row adds the bias for free.
+    """
+    bufs = _workspace.__dict__.setdefault("bufs", {})
+    buf = bufs.get((tag, shape))
+    if buf is None:
+        buf = bufs[(tag, shape)] = np.empty(shape, F32)
+        if ones_column:
+            buf[..., -1] = 1.0
+    return buf
+
+
+GELU_ROWS = 128  # rows per pass: GELU's four [rows, d_ff] buffers then stay in the core's L2
+
+
+def gelu(x: np.ndarray) -> np.ndarray:
+    """Exact GELU in place, in blocks of rows.  [rows, n] -> [rows, n]"""
+    if x.ndim != 2 or len(x) <= 2 * GELU_ROWS:
+        s = _scratch((3,) + x.shape, "gelu")
+        return gelu_(x, s[0], s[1], s[2])
+    s = _scratch((3, GELU_ROWS, x.shape[1]), "gelu")
+    for i in range(0, len(x), GELU_ROWS):
+        n = min(GELU_ROWS, len(x) - i)
+        gelu_(x[i: i + n], s[0, :n], s[1, :n], s[2, :n])
+    return x
+
+
+def standardize_folded(x: np.ndarray) -> np.ndarray:
+    """LayerNorm without affine, in folded form for the next linear (`folded_weights`).  [..., d] -> [..., d + 2]
+
+    The result lives in a per-thread buffer: every caller consumes it at once (a matmul).
+    """
+    out = _scratch(x.shape[:-1] + (x.shape[-1] + FOLDED_COLS,), "norm+2", ones_column=True)
+    return standardize_folded_(x, out)
+
+
+def standardize(x: np.ndarray) -> np.ndarray:
+    """LayerNorm without affine (folded into the next linear).  [..., d] -> [..., d]
+
+    The result lives in a per-thread buffer: every caller consumes it at once (a matmul).
+    """
+    return standardize_(x, _scratch(x.shape, "norm"))
+
+
+def attend(q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """softmax(q k^T) v per head, q in log2 units (scale and log2(e) already in it), heads
+    concatenated per token.
+
+    q [b, h, Nq, e], k, v [b, h, Nk, e] -> [b Nq, h e]. q, k, v may be strided views of a
+    packed projection (BLAS reads them in place); the heads' outputs are written straight into
+    token-major rows, so no transposed copy is made on either side.
+    """
+    b, h, nq, e = q.shape
+    out = np.empty((b, nq, h, e), F32)
+    for i in range(b):  # one window's weights at a time stay in the core's cache (2-8 % faster)
+        s = np.matmul(q[i], k[i].swapaxes(-1, -2))  # [h, Nq, Nk]
+        sums = softmax2_rows_(s, dot_bound(q[i], k[i]))  # [h, Nq, 1]
+        np.matmul(s, v[i], out=out[i].transpose(1, 0, 2))  # [h, Nq, e] view of the rows
+        # normalise the small [Nq, e] product rather than the [Nq, Nk] weights, token-major
+        # (contiguous rows: half the time of the same product on the head-major view)
+        out[i] *= np.reciprocal(sums).transpose(1, 0, 2)  # [Nq, h, e] *= [Nq, h, 1]
+    return out.reshape(b * nq, h * e)
 
 
 def available_cores() -> int:

@@ -26,13 +26,6 @@ class Normalizer:
         """[..., 50] dataset units -> model units."""
         return ((np.asarray(raw, F32) - self.insoles_mean) / self.insoles_std).astype(F32)
 
-    def denormalize_insole(self, c: np.ndarray) -> np.ndarray:
-        return (np.asarray(c, F32) * self.insoles_std + self.insoles_mean).astype(F32)
-
-    def normalize_poses(self, poses: np.ndarray) -> np.ndarray:
-        """[..., 66] metres -> model units."""
-        return ((np.asarray(poses, F32) - self.poses_mean) / self.poses_std).astype(F32)
-
     def denormalize_poses(self, x: np.ndarray) -> np.ndarray:
         """[..., 66] model units -> metres (root displacement, then 21 root-relative joints)."""
         return (np.asarray(x, F32) * self.poses_std + self.poses_mean).astype(F32)

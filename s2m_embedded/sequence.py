@@ -24,11 +24,10 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from . import blas
-from .crew import Broken
 from .errors import S2MError
 from .model import Condition, Model
-from .noise import NoiseSource, RecordedNoise, SeededNoise
+from .noise import NoiseSource, SeededNoise
+from .parallel import Broken
 from .scheduler import make_scheduler
 
 F32 = np.float32
@@ -168,13 +167,6 @@ class Trajectory:
             self._failed = True
             self._cv.notify_all()
 
-    @classmethod
-    def complete(cls, x: np.ndarray) -> Trajectory:
-        tr = cls(len(x), x.shape[1])
-        tr.x[:] = x
-        tr._filled = len(x)
-        return tr
-
 
 class _Sampler:
     """Runs the diffusion chain of a batch of consecutive windows, inpainting as it goes."""
@@ -285,16 +277,17 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
     c_norm = model.normalizer.normalize_insole(raw)
     windows = np.stack([c_norm[p.start: p.start + W] for p in plans])  # [n_windows, W, 50]
     core = _Sampler(model, steps, sampler, w, _make_noise(model, seed, noise))
+    execution = model.execution
     starts = list(range(0, len(plans), batch))
-    if model.workers is not None and batch > 1 and len(plans) > 1:
+    if execution.splits_windows and batch > 1 and len(plans) > 1:
         # The first window is the only one that needs every frame predicted (the others' last
         # layer skips their inpainted half): alone, its chunk-mates need not compute those rows.
         starts = [0, *range(1, len(plans), batch)]
     ends = starts[1:] + [len(plans)]
     chunks = [(plans[a:b], windows[a:b]) for a, b in zip(starts, ends)]
     x0s: List[np.ndarray] = [np.empty(0)] * len(chunks)
-    crew = model.crew
-    if crew is None or len(chunks) == 1:  # one core (or one chunk): the model splits each call
+    n_chains = min(execution.chains, len(chunks))
+    if n_chains == 1:  # the model splits each call over its cores
         carry = None
         for j, (ps, cs) in enumerate(chunks):
             x0s[j], carry = core.run(ps, cs, carry)
@@ -316,7 +309,7 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
 
         def chains(member: int) -> None:
             try:
-                for j in range(member, len(chunks), crew.n):
+                for j in range(member, len(chunks), n_chains):
                     ps, cs = chunks[j]
                     x0s[j], _ = core.run(ps, cs, traj(j - 1) if j else None, traj(j), threads=1)
                     with lock:
@@ -328,8 +321,7 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
                         tr.fail()  # nobody waits for a chain that will not come
                 raise
 
-        with blas.single_threaded():
-            crew.run(chains, list(range(min(crew.n, len(chunks)))))
+        execution.run_chains(chains, n_chains)
     x0_all = np.concatenate(x0s)
     disp_all = np.concatenate([model.displacement(cs) for _, cs in chunks])
     disp = np.concatenate([disp_all[p.index, p.emit_from:] for p in plans])
@@ -382,14 +374,6 @@ class Reconstructor:
     @property
     def steps(self) -> int:
         return self._core.steps
-
-    @property
-    def frames_received(self) -> int:
-        return self._received
-
-    @property
-    def frames_emitted(self) -> int:
-        return self._emitted
 
     def push(self, frames: np.ndarray) -> Motion:
         """Add raw insole frames [n, 50]; returns the pose frames finished by them (maybe none)."""
@@ -451,7 +435,3 @@ class Reconstructor:
         return Motion(e((0, 22, 3), F32), e((0, 3), F32), e((0, 21, 3), F32), e((0, 66), F32), start=self._emitted,
                       **extra)
 
-
-def recorded_noise(draws: np.ndarray, steps: int) -> RecordedNoise:
-    """Convenience: replay draws recorded in the authors' order (e.g. golden.npz `noise`)."""
-    return RecordedNoise(draws, steps)

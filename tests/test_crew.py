@@ -3,7 +3,7 @@ import threading
 
 import pytest
 
-from s2m_embedded.crew import Broken, Crew, Rendezvous
+from s2m_embedded.parallel.crew import Broken, Crew, Rendezvous
 
 
 def test_every_member_runs_its_part_and_meets_the_others():

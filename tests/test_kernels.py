@@ -9,12 +9,12 @@ from s2m_embedded.kernels import (
     EXP2_SAFE,
     FOLDED_COLS,
     LN_EPS,
+    folded_weights,
     gelu_,
     softmax2_rows_,
     standardize_,
     standardize_folded_,
 )
-from s2m_embedded.model import _folded
 
 F32 = np.float32
 
@@ -34,7 +34,7 @@ def test_folded_layernorm_then_linear_equals_layernorm_then_linear(offset):
     b = rng.standard_normal(48).astype(F32)
     out = np.empty((2, 37, 64 + FOLDED_COLS), F32)
     out[..., -1] = 1.0
-    got = standardize_folded_(x, out) @ _folded(w, b)
+    got = standardize_folded_(x, out) @ folded_weights(w, b)
     want = _layernorm64(x) @ w.astype(np.float64) + b
     # no worse than the plain two-pass float32 LayerNorm (whose mean itself rounds at large offsets)
     two_pass = standardize_(x, np.empty_like(x)) @ w + b
@@ -53,7 +53,7 @@ def test_folded_layernorm_accepts_strided_row_blocks():
     out[..., -1] = 1.0
     standardize_folded_(block, out)
     w = np.eye(32, dtype=F32)
-    got = out @ _folded(w, np.zeros(32, F32))
+    got = out @ folded_weights(w, np.zeros(32, F32))
     np.testing.assert_allclose(got, _layernorm64(block), atol=3e-6)
 
 

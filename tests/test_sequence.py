@@ -178,7 +178,7 @@ def test_chunk_pipeline_across_threads_equals_one_thread(small) -> None:
     ref = reconstruct(one, raw, seed=3)
     for threads, batch in ((2, 2), (3, 1), (2, 3)):
         many = load_model(small.path, threads=threads, parallel="threads")
-        assert many.crew is not None and many.crew.n == threads
+        assert many.execution.crew is not None and many.execution.chains == threads
         got = reconstruct(many, raw, seed=3, batch=batch)
         assert np.abs(got.poses_normalized - ref.poses_normalized).max() < 1e-5, (threads, batch)
         assert np.abs(got.global_joints - ref.global_joints).max() < 1e-5
@@ -191,7 +191,7 @@ def test_windows_split_over_processes_equal_one_process(small) -> None:
     ref = reconstruct(one, raw, seed=3)
     for threads, batch in ((2, 2), (3, 1), (2, 3), (2, 5), (2, 7)):  # 7: more windows than the shared arena holds
         many = load_model(small.path, threads=threads, parallel="processes")
-        assert many.workers is not None and len(many.workers.children) == threads - 1
+        assert many.execution.workers is not None and len(many.execution.workers.children) == threads - 1
         assert batch != 7 or batch > many.call_windows
         got = reconstruct(many, raw, seed=3, batch=batch)
         assert np.abs(got.poses_normalized - ref.poses_normalized).max() < 1e-5, (threads, batch)

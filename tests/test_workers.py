@@ -1,4 +1,4 @@
-"""Worker processes (s2m_embedded/workers.py): real forks, real pipes, real signals."""
+"""Worker processes (s2m_embedded/parallel/processes.py): real forks, real pipes, real signals."""
 from __future__ import annotations
 
 import gc
@@ -56,17 +56,17 @@ def test_a_live_window_split_over_processes_equals_one_process(small_path):
     two = load_model(small_path, threads=2, parallel="processes")
     x, cond = _inputs(one)
     for keep_from in (0, one.window // 2):
-        jobs = two.workers.jobs
+        jobs = two.execution.workers.jobs
         ref = one.denoise(x, 7, cond, keep_from=keep_from)
         got = two.denoise(x, 7, cond, keep_from=keep_from)  # B = 1: token rows split, a meeting per layer
-        assert two.workers.jobs == jobs + 1
+        assert two.execution.workers.jobs == jobs + 1
         assert np.abs(got - ref).max() < 1e-5
         assert np.abs(got[:, keep_from:]).min() > 0
 
 
 def test_workers_end_with_the_model(small_path):
     model = load_model(small_path, threads=3, parallel="processes")
-    pids = [c.pid for c in model.workers.children]
+    pids = [c.pid for c in model.execution.workers.children]
     assert len(pids) == 2 and all(_alive(p) for p in pids)
     del model
     gc.collect()
@@ -77,13 +77,13 @@ def test_a_killed_worker_is_reported_and_the_call_still_succeeds(small_path):
     one = load_model(small_path, threads=1)
     model = load_model(small_path, threads=2, parallel="processes")
     x, cond = _inputs(one)
-    pid = model.workers.children[0].pid
+    pid = model.execution.workers.children[0].pid
     os.kill(pid, signal.SIGKILL)  # what the kernel's OOM killer does
     assert _gone(pid)
     with pytest.warns(RuntimeWarning, match=f"worker process {pid} ended unexpectedly; the model continues"):
         got = model.denoise(x, 5, cond)  # redone in this process: nothing of the broken call is kept
     assert np.abs(got - one.denoise(x, 5, cond)).max() < 1e-5
-    assert model.workers.children == []
+    assert model.execution.workers.children == []
     assert np.abs(model.denoise(x, 4, cond) - one.denoise(x, 4, cond)).max() < 1e-5  # and so on, silently
 
 
@@ -95,7 +95,7 @@ def test_workers_hold_none_of_the_parents_files(small_path):
     os.set_blocking(r, False)
     assert os.read(r, 1) == b""  # EOF: no worker kept the write end open
     os.close(r)
-    assert _alive(model.workers.children[0].pid)
+    assert _alive(model.execution.workers.children[0].pid)
 
 
 def test_workers_exit_when_the_parent_dies(small_path, tmp_path):
@@ -103,7 +103,7 @@ def test_workers_exit_when_the_parent_dies(small_path, tmp_path):
         "import os, sys\n"
         "from s2m_embedded import load_model\n"
         f"m = load_model({str(small_path)!r}, threads=2, parallel='processes')\n"
-        "print(m.workers.children[0].pid, flush=True)\n"
+        "print(m.execution.workers.children[0].pid, flush=True)\n"
         "os.kill(os.getpid(), 9)\n"  # no cleanup of any kind
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
@@ -117,14 +117,14 @@ def test_ctrl_c_and_sigterm_are_left_to_the_parent(small_path, sig):
     """A terminal's Ctrl-C and a service manager's SIGTERM signal the whole process group; workers
     ignore them (the parent flushes and ends them), so the signal straight to a worker leaves it serving."""
     model = load_model(small_path, threads=2, parallel="processes")
-    pid = model.workers.children[0].pid
+    pid = model.execution.workers.children[0].pid
     os.kill(pid, sig)
     time.sleep(0.2)
     assert _alive(pid)
     x, cond = _inputs(model)
-    jobs = model.workers.jobs
+    jobs = model.execution.workers.jobs
     assert np.abs(model.denoise(x, 3, cond) - load_model(small_path, threads=1).denoise(x, 3, cond)).max() < 1e-5
-    assert model.workers.jobs == jobs + 1
+    assert model.execution.workers.jobs == jobs + 1
 
 
 def test_an_unknown_parallel_mode_is_refused(small_path):

@@ -1,4 +1,4 @@
-"""Worker processes that take a share of every denoiser call: the model's second core without the GIL.
+"""Worker processes that take a share of every network call: the model's second core without the GIL.
 
 Why processes and not threads: a denoising step is a few hundred NumPy calls of 10-100 us each.
 Two threads running them contend for Python's GIL between calls; every time one has to wait, it
@@ -6,13 +6,13 @@ sleeps on a futex and its core idles, and on the 2-core board this costs 15-20 %
 thread's work (measured: one layer on 150 token rows, 3.29 ms in two threads against 2.84 ms
 in two processes, 2.64 ms alone). Forked processes share no GIL.
 
-How: `WorkerProcesses(n)` forks n copies of the calling process once the model's weights are
-prepared (the children inherit them, copy-on-write), and allocates an arena of shared memory
-before forking: the token rows h, the tokens' keys and values, the condition's keys and
-values, the timesteps. For each call the parent copies its inputs into the arena, sends each
-child a job header through its pipe (which windows or token rows are its share), runs its own
-share, and waits for every child's final token. Token-row splits meet once per layer, when all
-rows' keys and values are in the arena: the children write b"m" and wait for b"g".
+How: `WorkerProcesses(n, serve)` forks n copies of the calling process once the model's weights
+are prepared (the children inherit them, copy-on-write) and its `Arena` of shared memory is
+allocated. For each call the parent writes the inputs into the arena, sends each child its job
+(opaque bytes: execution.py packs and unpacks them) through its pipe, runs its own share, and
+waits for every child's final token. Shares that meet (token-row splits: once per layer, when
+all rows' keys and values are in the arena) do so through `Meeting.wait`: the children write
+b"m" and wait for b"g".
 
 Pipes carry everything else too, so the kernel orders the shared-memory writes before the
 token that announces them (no reliance on x86's store order: boards are ARM). A child that
@@ -20,7 +20,7 @@ dies closes its pipe: the parent reads EOF, warns, and the model redoes the call
 one process.
 A parent that dies closes the children's pipes: they read EOF and exit.
 
-Per-job protocol. Parent -> child: b"J" + header, later b"g" (go on) or b"A" (abort) at
+Per-job protocol. Parent -> child: b"J" + length (4 bytes) + job, later b"g" (go on) or b"A" (abort) at
 meetings; stray bytes before b"J" are skipped, so an abort that arrives after the child
 finished is harmless. Child -> parent: any number of b"m", then exactly one terminal token:
 b"d" (done), b"a" (aborted at a meeting), or b"E" + length + message (its error).
@@ -39,12 +39,10 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .errors import S2MError
+from ..errors import S2MError
 
 F32 = np.float32
-# B, n_cond, keep_from, windows start/stop, rows start/stop, share of the wanted rows lo/hi, meets,
-# whole (the share embeds its windows' inputs and computes their outputs too)
-_HEADER = struct.Struct("<11q")
+_LENGTH = struct.Struct("<I")
 
 
 class _Aborted(Exception):
@@ -115,13 +113,20 @@ class Arena:
         return self.arrays[name]
 
 
-class _ParentMeet:
-    """Party 0 of a meeting: collects every child's b"m", then sends each b"g"."""
+class Meeting:
+    """Where the processes sharing a job meet: `wait()` returns once every one of them is there."""
+
+    def wait(self) -> None:
+        raise NotImplementedError
+
+
+class _ParentMeet(Meeting):
+    """The parent's side: collects every child's b"m", then sends each b"g"."""
 
     def __init__(self, pool: WorkerProcesses, n: int) -> None:
         self.pool, self.n = pool, n  # the children with a share of this job
 
-    def wait(self, party: int) -> None:
+    def wait(self) -> None:
         n = self.n
         for i in range(n):
             self.pool.expect_meeting(i)
@@ -129,11 +134,11 @@ class _ParentMeet:
             self.pool.send(i, b"g")
 
 
-class _ChildMeet:
+class _ChildMeet(Meeting):
     def __init__(self, down: int, up: int) -> None:
         self.down, self.up = down, up
 
-    def wait(self, party: int) -> None:
+    def wait(self) -> None:
         os.write(self.up, b"m")
         token = _read(self.down, 1)
         if token == b"A":
@@ -149,25 +154,22 @@ class _Child:
         self.error: Optional[str] = None
 
 
-# B, n_cond, keep_from, windows, rows, share of the wanted rows, meets, whole
-Job = Tuple[int, int, int, slice, slice, Tuple[int, int], bool, bool]
-Work = Callable[[Job, Any], None]  # runs one share: (job, meet or None)
+Serve = Callable[[bytes, Meeting], None]  # a child's side of one job: (job, its meeting)
 
 
 class WorkerProcesses:
-    """n forked children serving `work(job, meet)` on the shared arena (see the module doc)."""
+    """n forked children, each running `serve(job, meeting)` for every job it is sent (see the module doc)."""
 
-    def __init__(self, n: int, arena: Arena, work: Work) -> None:
-        self.arena = arena
+    def __init__(self, n: int, serve: Serve) -> None:
         self.owner = os.getpid()  # a process forked from ours later must not drive our children
         self.children: List[_Child] = []
         self._lock = threading.Lock()
         self.broken: Optional[str] = None
         self.jobs = 0  # calls shared with the children so far
         for _ in range(n):
-            self._spawn(work)
+            self._spawn(serve)
 
-    def _spawn(self, work: Work) -> None:
+    def _spawn(self, serve: Serve) -> None:
         down_r, down_w = os.pipe()
         up_r, up_w = os.pipe()
         with warnings.catch_warnings():
@@ -184,7 +186,7 @@ class WorkerProcesses:
                 _child_setup(keep=(down_r, up_w))
                 os.set_blocking(down_r, False)
                 os.write(up_w, b"r")  # set up: holds none of the parent's files any more
-                _serve(work, down_r, up_w)
+                _serve(serve, down_r, up_w)
                 code = 0
             finally:
                 os._exit(code)
@@ -206,17 +208,14 @@ class WorkerProcesses:
     def release(self) -> None:
         self._lock.release()
 
-    def run(self, jobs: Sequence[Job], own: Callable[[Any], None]) -> None:
-        """Send jobs[i] to child i, run `own(meet)` here, wait for every child's final token."""
-        meets = jobs[0][6]
+    def run(self, jobs: Sequence[bytes], own: Callable[[Meeting], None]) -> None:
+        """Send jobs[i] to child i, run `own(meeting)` here, wait for every child's final token."""
         self.jobs += 1
         for i, job in enumerate(jobs):
-            B, n_cond, keep_from, bs, rs, share, m, whole = job
             self.children[i].terminal, self.children[i].error = None, None
-            self.send(i, b"J" + _HEADER.pack(B, n_cond, keep_from, bs.start, bs.stop, rs.start, rs.stop,
-                                             share[0], share[1], int(m), int(whole)))
+            self.send(i, b"J" + _LENGTH.pack(len(job)) + job)
         try:
-            own(_ParentMeet(self, len(jobs)) if meets else None)
+            own(_ParentMeet(self, len(jobs)))
             for i in range(len(jobs)):
                 self._finish(i)
         except BaseException:
@@ -255,7 +254,7 @@ class WorkerProcesses:
         if not token:
             self._break(f"worker process {child.pid} ended unexpectedly")
         if token == b"E":
-            (length,) = struct.unpack("<I", _read_exact(child.up, 4))
+            (length,) = _LENGTH.unpack(_read_exact(child.up, _LENGTH.size))
             child.error = _read_exact(child.up, length).decode("utf-8", "replace")
         if token in (b"d", b"a", b"E"):
             child.terminal = token
@@ -339,12 +338,12 @@ def _child_setup(keep: Tuple[int, ...]) -> None:
         os.closerange(lo, fd)  # serial ports, sockets, files: the child holds none open
         lo = fd + 1
     os.closerange(hi + 1, 1 << 16)
-    from . import blas
+    from .. import blas
 
     blas.set_threads(1)
 
 
-def _serve(work: Work, down: int, up: int) -> None:
+def _serve(serve: Serve, down: int, up: int) -> None:
     meet = _ChildMeet(down, up)
     while True:
         token = _read(down, 1)
@@ -352,17 +351,19 @@ def _serve(work: Work, down: int, up: int) -> None:
             return
         if token != b"J":
             continue  # an abort for a job this child had already finished
-        raw = _read_exact(down, _HEADER.size)
-        if len(raw) < _HEADER.size:
+        raw = _read_exact(down, _LENGTH.size)
+        if len(raw) < _LENGTH.size:
             return
-        B, n_cond, keep_from, b0, b1, r0, r1, s0, s1, m, whole = _HEADER.unpack(raw)
-        job = (B, n_cond, keep_from, slice(b0, b1), slice(r0, r1), (s0, s1), bool(m), bool(whole))
+        (length,) = _LENGTH.unpack(raw)
+        job = _read_exact(down, length)
+        if len(job) < length:
+            return
         try:
-            work(job, meet if m else None)
+            serve(job, meet)
         except _Aborted:
             os.write(up, b"a")
         except Exception as e:  # reported to the parent, which raises it
             msg = f"{type(e).__name__}: {e}".encode("utf-8", "replace")[:4000]
-            os.write(up, b"E" + struct.pack("<I", len(msg)) + msg)
+            os.write(up, b"E" + _LENGTH.pack(len(msg)) + msg)
         else:
             os.write(up, b"d")
