@@ -1,6 +1,6 @@
 """Where one denoising step's time goes, at the authors' config (d 256, W 100, T 200), one thread.
 
-Times each stage of `Model._layers` in isolation on the same shapes (B = 1 live window), so the
+Times each stage of a denoiser layer (model.denoiser_layer) in isolation on the same shapes (B = 1 live window), so the
 note on a missed target can say where the time goes. Run: python benchmarks/profile_step.py
 """
 from __future__ import annotations
@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from s2m_embedded import blas
-from s2m_embedded.model import _attend, _gelu, _standardize_folded, load_model
+from s2m_embedded.kernels import attend, gelu, standardize_folded
+from s2m_embedded.model import load_model
 from s2m_embedded.random_bundle import AUTHORS_CONFIG, random_bundle
 
 
@@ -31,32 +32,32 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         m = load_model(random_bundle(Path(tmp) / "b.s2m.npz", AUTHORS_CONFIG), threads=1)
     rng = np.random.default_rng(0)
-    L = m._prior["layers"][0]
-    A = L["attn"]
-    N, d, H = 300, 256, A["heads"]
+    L = m.denoiser.layers[0]
+    A = L.self_attn
+    N, d, H = 300, 256, A.heads
     e = d // H
     x = rng.standard_normal((1, 100, 63)).astype(np.float32)
     c = rng.standard_normal((1, 100, 50)).astype(np.float32)
     cond = m.condition(c)
     h = rng.standard_normal((1, N, d)).astype(np.float32)
-    y = _standardize_folded(h).reshape(N, d + 2).copy()  # folded form: the centring and the bias ride in the products
-    qkv = y @ A["in_wb"]
+    y = standardize_folded(h).reshape(N, d + 2).copy()  # folded form: the centring and the bias ride in the products
+    qkv = y @ A.qkv
     q, k, v = (qkv * np.float32(0.3)).reshape(1, N, 3, H, e).transpose(2, 0, 3, 1, 4)  # strided views, as in the model
-    o = _attend(q, k, v)
-    u = y @ L["w1b"]
-    qc = (y @ L["q_wb"]).reshape(1, N, 8, d // 8).transpose(0, 2, 1, 3)
+    o = attend(q, k, v)
+    u = y @ L.ffn_in
+    qc = (y @ L.control_q).reshape(1, N, 8, d // 8).transpose(0, 2, 1, 3)
     with blas.single_threaded():
         stages = {
-            "LayerNorm (x3)": 3 * best_ms(lambda: _standardize_folded(h)),
-            "self-attn in_proj [300x258]@[258x768]": best_ms(lambda: y @ A["in_wb"]),
-            "self-attn softmax(QK^T)V, 4 heads": best_ms(lambda: _attend(q, k, v)),
-            "self-attn out_proj": best_ms(lambda: o @ A["out_w"]),
-            "cross-attn Q proj": best_ms(lambda: y @ L["q_wb"]),
-            "cross-attn softmax(QK^T)V, 8 heads": best_ms(lambda: _attend(qc, cond.keys[0], cond.values[0])),
-            "cross-attn out proj": best_ms(lambda: o @ L["o_w"]),
-            "FFN linear1 [300x258]@[258x512]": best_ms(lambda: y @ L["w1b"]),
-            "FFN exact GELU [300x512]": best_ms(lambda: _gelu(u.copy())),
-            "FFN linear2": best_ms(lambda: u @ L["w2"]),
+            "LayerNorm (x3)": 3 * best_ms(lambda: standardize_folded(h)),
+            "self-attn in_proj [300x258]@[258x768]": best_ms(lambda: y @ A.qkv),
+            "self-attn softmax(QK^T)V, 4 heads": best_ms(lambda: attend(q, k, v)),
+            "self-attn out_proj": best_ms(lambda: o @ A.out),
+            "cross-attn Q proj": best_ms(lambda: y @ L.control_q),
+            "cross-attn softmax(QK^T)V, 8 heads": best_ms(lambda: attend(qc, cond.keys[0], cond.values[0])),
+            "cross-attn out proj": best_ms(lambda: o @ L.control_out),
+            "FFN linear1 [300x258]@[258x512]": best_ms(lambda: y @ L.ffn_in),
+            "FFN exact GELU [300x512]": best_ms(lambda: gelu(u.copy())),
+            "FFN linear2": best_ms(lambda: u @ L.ffn_out.w),
         }
         total_layer = sum(stages.values())
         step = best_ms(lambda: m.denoise(x, 50, cond), 30)

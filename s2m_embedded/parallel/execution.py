@@ -24,6 +24,7 @@ from typing import Any, Callable, List, Optional, Sequence
 
 import numpy as np
 
+from .. import blas
 from ..errors import S2MError
 from .crew import Crew, Rendezvous
 from .processes import Arena, Meeting, WorkerProcesses
@@ -184,8 +185,6 @@ class Execution:
 
     def run_chains(self, fn: Callable[[int], None], n: int) -> None:
         """fn(0) .. fn(n - 1) at once, one per member of the crew (n <= `chains`)."""
-        from .. import blas
-
         with blas.single_threaded():
             self.crew.run(fn, list(range(n)))  # type: ignore[union-attr]
 
