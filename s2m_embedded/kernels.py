@@ -110,7 +110,7 @@ def standardize_folded_(x: np.ndarray, out: np.ndarray) -> np.ndarray:
 
     out[..., :d] = x / sigma and out[..., d] = -mean / sigma; the caller keeps out[..., d + 1]
     at 1. Then out @ [W; 1^T W; b] = ((x - mean) / sigma) W + b: the matrix product does the
-    centring and adds the bias (model.py builds those weights). This replaces two broadcast
+    centring and adds the bias (folded_weights builds those weights). This replaces two broadcast
     passes over the rows, which NumPy runs at half the speed of plain ones, by one (3x faster
     than standardize_ on 600 rows of 256, measured). sigma comes from E[x^2] - mean^2; that
     cancels badly only when |mean| is large against sigma (the official model's LayerNorm

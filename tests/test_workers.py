@@ -130,3 +130,20 @@ def test_ctrl_c_and_sigterm_are_left_to_the_parent(small_path, sig):
 def test_an_unknown_parallel_mode_is_refused(small_path):
     with pytest.raises(S2MError, match="parallel mode 'gpu' unknown; use one of processes, threads"):
         load_model(small_path, threads=2, parallel="gpu")
+
+
+def test_calls_split_by_whole_windows_only_when_that_is_equal_work():
+    from s2m_embedded.parallel import Share, plan
+
+    windows = plan(6, 300, 6, 50, 2)  # six conditioned windows on two cores: three each, no meetings
+    assert [(s.window_slice, s.row_slice(300), s.by_rows) for s in windows] == [
+        (slice(0, 3), slice(0, 300), False), (slice(3, 6), slice(0, 300), False)]
+    live = plan(1, 300, 1, 50, 2)  # one live window: token rows of it, a meeting per layer
+    assert [(s.window_slice, s.row_slice(300), s.by_rows) for s in live] == [
+        (slice(0, 1), slice(0, 150), True), (slice(0, 1), slice(150, 300), True)]
+    wanted = np.arange(150)
+    assert np.array_equal(np.concatenate([s.part_of(wanted) for s in live]), wanted)
+    assert all(s.by_rows for s in plan(2, 300, 1, 0, 2))  # a guided pair: its conditioned half costs more
+    assert len(plan(1, 60, 1, 0, 4)) == 1  # too few rows to share
+    for s in windows + live:
+        assert Share.unpack(s.pack()) == s  # what a worker process receives is what was planned
