@@ -513,7 +513,13 @@ def _main_thread() -> bool:
 
 def _mp_context() -> Any:
     methods = multiprocessing.get_all_start_methods()
-    return multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    if "forkserver" not in methods:
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    # the server imports the runtime once; each worker forked from it starts without re-importing
+    ctx.set_forkserver_preload(["s2m_embedded.batch", "s2m_embedded.model", "s2m_embedded.replay",
+                                "s2m_embedded.contact", "firmware_bridge.gait_report"])
+    return ctx
 
 
 def _run_local(cfg: BatchConfig, tasks: List[Task], todo: List[int], sha: str, compare_sha: Optional[str],

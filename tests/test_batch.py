@@ -172,7 +172,7 @@ def test_dask_local_cluster_same_outputs(tmp_path, corpus, bundles):
             "gain": None, "calibration": None, "skeleton": None}
     local = tmp_path / "local"
     run_batch(files[:2], BatchConfig(outdir=local, model=bundles["a"], options=opts, quiet=True))
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
         rows = run_batch(files, BatchConfig(outdir=tmp_path / "dask", model=bundles["a"], options=opts, quiet=True,
                                             scheduler=cluster.scheduler_address))
     by = {Path(r["recording"]).name: r for r in rows}
