@@ -15,10 +15,11 @@
 
 A window's poses come at once; one thread sends every sink's poses paced at the pose rate (times
 `pace` for a paced replay; at once when pace is 0), so a consumer sees a steady stream, and the
-session never waits for the network. Its queue is bounded: when poses come faster than they can
-be sent the oldest are dropped and counted. A consumer that is not there costs a counter: a send
-that fails (ECONNREFUSED after an ICMP port-unreachable, a full socket buffer, no route) is
-counted as lost, never raised. `status()` gives the rate and the loss for the status line.
+session never waits for the network (a backlog of more than 2 s goes four times faster until it is
+shorter, spread out still: a burst would overflow the receivers' socket buffers). Its queue is
+bounded: when poses come faster than they can be sent the oldest are dropped and counted. A
+consumer that is not there costs a counter: a send that fails (ECONNREFUSED after an ICMP
+port-unreachable, a full socket buffer, no route) is counted as lost, never raised. `status()` gives the rate and the loss for the status line.
 """
 from __future__ import annotations
 
@@ -41,7 +42,8 @@ from .sequence import FPS, Motion
 from .skeleton import JOINT_NAMES
 
 QUEUE_S = 10.0  # seconds of poses a sink holds before its oldest are dropped
-CATCH_UP_S = 2.0  # a backlog longer than this is sent at once instead of paced
+CATCH_UP_S = 2.0  # a backlog longer than this is sent CATCH_UP_SPEED times faster
+CATCH_UP_SPEED = 4.0
 SLACK_S = 0.005  # a pose due this soon goes now: the sinks' sends share one wake-up
 LSL_CHANNELS = 73
 JSON_DECIMALS = 5  # as `s2m tail`'s default
@@ -147,7 +149,7 @@ class PacedSink:
 
     def close(self) -> List[Path]:
         """Send what is queued (paced, at most a few seconds more), then stop."""
-        deadline = time.monotonic() + CATCH_UP_S + 3.0
+        deadline = time.monotonic() + CATCH_UP_S + QUEUE_S / CATCH_UP_SPEED + 1.0
         with self._pacer.cond:
             while self._queue and time.monotonic() < deadline:
                 self._pacer.cond.wait(0.1)
@@ -184,9 +186,11 @@ class PacedSink:
         if self.pace <= 0:
             return True
         period = 1.0 / (self.fps * self.pace)
+        if len(self._queue) * period > CATCH_UP_S:
+            period /= CATCH_UP_SPEED  # far behind: catch up faster, still spread (a burst would overflow receivers)
         if self._due < now - period:
             self._due = now  # idle until now: start at once
-        if self._due <= now + SLACK_S or len(self._queue) * period > CATCH_UP_S:  # far behind: catch up unpaced
+        if self._due <= now + SLACK_S:
             self._due = max(self._due, now - period) + period
             return True
         return False
