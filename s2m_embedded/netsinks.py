@@ -19,7 +19,8 @@ session never waits for the network (a backlog of more than 2 s goes four times 
 shorter, spread out still: a burst would overflow the receivers' socket buffers). Its queue is
 bounded: when poses come faster than they can be sent the oldest are dropped and counted. A
 consumer that is not there costs a counter: a send that fails (ECONNREFUSED after an ICMP
-port-unreachable, a full socket buffer, no route) is counted as lost, never raised. `status()` gives the rate and the loss for the status line.
+port-unreachable, a full socket buffer, no route) is counted as lost, never raised. `status()`
+gives the rate and the loss for the status line.
 """
 from __future__ import annotations
 
