@@ -19,10 +19,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def system_summary() -> dict:
-    from . import blas
+    import os
+
+    from . import blas, cores
     from .kernels import available_cores, default_threads
 
-    return {"blas": blas.describe(), "cores_available": available_cores(), "cores_used": default_threads(),
+    n = available_cores()
+    prefix = cores.machine_key(n, "")
+    measured = {k[len(prefix):]: v for k, v in cores.entries().items() if k.startswith(prefix)}
+    return {"blas": blas.describe(), "cores_available": n,
+            "cores_used": default_threads() if os.environ.get("S2M_THREADS") else None,
+            "cores_measured": measured, "cores_cache": str(cores.cache_path()),
             "workers_possible": blas.oversubscription_safe(), "warning": blas.warning()}
 
 
@@ -37,7 +44,14 @@ def run_system(as_json: bool) -> int:
         "thread count not controllable"
     print(f"  {control}; {'single-threaded: ' if b['threading'] == 'single-threaded' else ''}"
           f"worker processes {'can' if s['workers_possible'] else 'cannot'} share the cores without oversubscribing")
-    print(f"  cores available {s['cores_available']}, used {s['cores_used']} (S2M_THREADS or --threads to change)")
+    if s["cores_used"] is not None:
+        print(f"  cores available {s['cores_available']}, used {s['cores_used']} (S2M_THREADS)")
+    else:
+        print(f"  cores available {s['cores_available']}; used: one or all, whichever a live step runs faster "
+              "(measured when a model loads; S2M_THREADS or --threads to choose)")
+        for model, e in s["cores_measured"].items():
+            print(f"    {model}: {e.get('threads')} (1 core {e.get('one_ms')} ms, all {e.get('all_ms')} ms a step; "
+                  f"cached in {s['cores_cache']})")
     if s["warning"]:
         print(s["warning"])
     return 0

@@ -20,6 +20,7 @@ hidden size, H self-attention heads of e = d / H, 8 cross-attention heads of dk 
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, Optional, Tuple
@@ -28,7 +29,7 @@ import numpy as np
 
 from firmware_bridge.features import CONDITION_COMPONENTS, IMU_FEATURES
 
-from . import blas, bundle
+from . import blas, bundle, cores
 from .allocator import keep_freed_memory
 from .errors import S2MError
 from .kernels import (
@@ -284,6 +285,7 @@ class Model:
         self.normalizer = Normalizer.from_manifest(manifest["normalizer"])
         self.path = path
         self._counts = {net: int(sum(v.size for v in a.values())) for net, a in arrays.items()}
+        chosen = threads is not None or bool(os.environ.get("S2M_THREADS"))
         self.threads = max(1, threads if threads is not None else default_threads())
         keep_freed_memory()  # the step's temporaries are reused, not page-faulted in again
         self.denoiser = prepare_denoiser(arrays["model_prior"], arrays["model"], self.config)
@@ -291,12 +293,39 @@ class Model:
         self.displacer = prepare_displacement(arrays["model_trans"], self.config)
         # Each call is split over `threads` cores (parallel/), BLAS single-threaded inside each
         # share (blas.py); worker processes fork now that the prepared weights exist, so they
-        # inherit them.
-        self.parallel = parallel_mode(parallel) if self.threads > 1 and blas.controllable() else "none"
+        # inherit them. A BLAS whose threads cannot be controlled and that may run several would
+        # oversubscribe the cores: one core then, unless `parallel` was asked for.
+        mode = parallel_mode(parallel)  # an unknown mode is refused whatever the BLAS
+        shared = self.threads > 1 and (parallel is not None or blas.oversubscription_safe())
+        self.parallel = mode if shared else "none"
         net = self.denoiser
-        shape = CallShape(layers=len(net.layers), window=net.window, tokens=3 * net.window, width=net.width,
-                          heads=net.layers[0].self_attn.heads, cross_heads=bundle.CROSS_HEADS)
-        self.execution = Execution(_DenoiseWork(net), shape, self.threads, self.parallel)
+        self._shape = CallShape(layers=len(net.layers), window=net.window, tokens=3 * net.window, width=net.width,
+                                heads=net.layers[0].self_attn.heads, cross_heads=bundle.CROSS_HEADS)
+        self.execution = Execution(_DenoiseWork(net), self._shape, self.threads, self.parallel)
+        # Nobody chose the cores: one or all, whichever runs a live step faster here (cores.py).
+        self.cores_choice: Optional[Dict[str, Any]] = None
+        if not chosen and self.execution.cores > 1:
+            self.cores_choice = self._choose_cores()
+
+    def _choose_cores(self) -> Dict[str, Any]:
+        net, n = self.denoiser, self.execution.cores
+        W = net.window
+        rng = np.random.default_rng(0)
+        cond = self.condition(rng.standard_normal((1, W, 50)).astype(F32))
+        x = rng.standard_normal((2, W, 63)).astype(F32)
+
+        def live_step(cores_used: int) -> None:  # the guided sampler's call for a live window
+            self.denoise(x, max(1, net.steps // 2), cond, uncond_rows=1, keep_from=W // 2, threads=cores_used)
+
+        key = cores.machine_key(n, f"W{W} d{net.width} layers{len(net.layers)} {self.parallel}")
+        choice = cores.choose(key, live_step, n)
+        if choice["threads"] == 1:
+            for pool in (self.execution.workers, self.execution.crew):
+                if pool is not None:
+                    pool.close()
+            self.threads, self.parallel = 1, "none"
+            self.execution = Execution(_DenoiseWork(net), self._shape, 1, "none")
+        return choice
 
     @property
     def call_windows(self) -> int:
@@ -387,8 +416,10 @@ class _DenoiseWork:
 def load_model(path: str | Path, threads: Optional[int] = None, parallel: Optional[str] = None) -> Model:
     """Load an `.s2m.npz` bundle written by s2m-convert (validated: format, version, shapes).
 
-    threads: cores each step uses (default: $S2M_THREADS, else all this process may use).
-    parallel: "processes" (default where os.fork exists) or "threads" (see parallel/).
+    threads: cores each step uses (default: $S2M_THREADS, else one or all this process may use,
+    whichever runs a live step faster: measured once, cached, see cores.py).
+    parallel: "processes" (default where os.fork exists) or "threads" (see parallel/); always honoured,
+    also with a BLAS whose threads cannot be controlled (blas.py).
     """
     manifest, arrays = bundle.read(path)
     return Model(manifest, arrays, threads=threads, path=Path(path), parallel=parallel)

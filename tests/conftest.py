@@ -11,6 +11,10 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
+# Every core, as the tests expect, rather than the start-up measurement (cores.py), whose choice on
+# a shared machine depends on what else runs; tests/test_cores.py measures with this unset.
+os.environ.setdefault("S2M_THREADS", str(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                                         else os.cpu_count() or 1))
 SHARED = Path(os.environ.get("S2M_SHARED", REPO.parent / "shared"))
 
 

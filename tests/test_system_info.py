@@ -29,10 +29,24 @@ def test_system_names_the_blas_library_this_numpy_maps() -> None:
         assert s["warning"] is None
     assert b["controllable"] == (b["threads"] is not None)
     assert s["workers_possible"] == (b["controllable"] or b["threading"] == "single-threaded")
-    assert 1 <= s["cores_used"] <= s["cores_available"] <= (os.cpu_count() or 1)
+    assert 1 <= s["cores_available"] <= (os.cpu_count() or 1)
+    assert s["cores_used"] == int(os.environ["S2M_THREADS"])  # conftest sets it
     text = info("--system")
     assert text.returncode == 0 and f"BLAS {b['vendor']} ({b['threading']})" in text.stdout
     assert f"cores available {s['cores_available']}" in text.stdout
+
+
+def test_system_without_s2m_threads_shows_the_measured_choice(tmp_path) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "S2M_THREADS"}
+    env["XDG_CACHE_HOME"] = str(tmp_path)
+    demo = [*S2M, "demo", "--seconds", "4", "--steps", "2", "-o", str(tmp_path / "d")]
+    assert subprocess.run(demo, capture_output=True, text=True, cwd=REPO, timeout=300, env=env).returncode == 0
+    proc = subprocess.run([*S2M, "info", "--system", "--json"], capture_output=True, text=True, cwd=REPO,
+                          timeout=60, env=env)
+    s = json.loads(proc.stdout)
+    assert s["cores_used"] is None and s["cores_cache"].startswith(str(tmp_path))
+    (choice,) = s["cores_measured"].values()
+    assert choice["threads"] in (1, s["cores_available"]) and choice["one_ms"] > 0
 
 
 def test_system_cores_follow_s2m_threads() -> None:
