@@ -36,7 +36,9 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="noise seed (default 0)")
     parser.add_argument("--vertical-th", action="store_true",
                         help="zero small vertical root displacements (the authors' vertical_th option)")
-    parser.add_argument("--threads", type=int, metavar="N", help="threads for the network (default: all cores)")
+    parser.add_argument("--threads", type=int, metavar="N",
+                        help="cores for the network (default: $S2M_THREADS, else one or all, whichever is measured "
+                             "faster)")
     add_contact_argument(parser)
 
 

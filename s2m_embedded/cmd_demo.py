@@ -33,7 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED,
                         help=f"held-out seed: the walker, the walk and the sampler noise (default {DEFAULT_SEED})")
     parser.add_argument("--model", metavar="BUNDLE", help="another .s2m.npz bundle (default: the bundled demo model)")
-    parser.add_argument("--threads", type=int, default=None, help="compute threads (default: all cores)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="compute cores (default: $S2M_THREADS, else one or all, whichever is measured faster)")
     add_contact_argument(parser)
 
 

@@ -268,5 +268,5 @@ def check_threads(value: object, option: str = "--threads") -> int:
         n = 0
     if not 1 <= n <= cores:
         raise S2MError(f"{option} {value}: this process may use {cores} core{'s' * (cores != 1)}; "
-                       f"give 1..{cores} (default: all of them)")
+                       f"give 1..{cores}")
     return n
