@@ -318,7 +318,7 @@ def run_task(source: str, outputs: Sequence[str], options: Dict[str, Any],
         return _failure(e)
 
 
-def run_remote_task(name: str, recording: bytes, formats: Sequence[str], options: Dict[str, Any],
+def run_remote_task(name: str, shown: str, recording: bytes, formats: Sequence[str], options: Dict[str, Any],
                     bundles: Sequence[Tuple[str, bytes]]) -> Dict[str, Any]:
     """run_task on a cluster worker: the recording comes as bytes, the output files go back as bytes."""
     folder = Path(tempfile.mkdtemp(prefix="s2m-batch-task-"))
@@ -327,6 +327,8 @@ def run_remote_task(name: str, recording: bytes, formats: Sequence[str], options
         source.write_bytes(recording)
         outs = [folder / f"{source.stem}.{fmt}" for fmt in formats]
         row = run_task(str(source), [str(p) for p in outs], options, [(sha, None, data) for sha, data in bundles])
+        if row.get("error"):
+            row["error"] = row["error"].replace(str(source), shown)  # the path the user gave, not the worker's copy
         row["files"] = {p.name: p.read_bytes() for p in outs if p.is_file()} if row.get("status") == "ok" else {}
         return row
     finally:
@@ -603,8 +605,8 @@ def _run_dask(cfg: BatchConfig, tasks: List[Task], todo: List[int], sha: str, co
                 data = b""
                 finish(i, {"status": "failed", "error": f"{task.source}: {e.strerror}"})
                 return None
-            fut = client.submit(run_remote_task, task.source.name, data, cfg.formats, cfg.options, shipped,
-                                pure=False)
+            fut = client.submit(run_remote_task, task.source.name, str(task.source), data, cfg.formats, cfg.options,
+                                shipped, pure=False)
             futures[fut] = i
             return fut
 

@@ -177,6 +177,7 @@ def test_dask_local_cluster_same_outputs(tmp_path, corpus, bundles):
                                             scheduler=cluster.scheduler_address))
     by = {Path(r["recording"]).name: r for r in rows}
     assert by["damaged.txt"]["status"] == "failed" and by["walk0.txt"]["status"] == "ok"
+    assert by["damaged.txt"]["error"].startswith(files[2])  # the user's path, not the worker's copy
     for name in ("walk0", "walk1"):
         np.testing.assert_array_equal(joints(local / f"{name}.npz"), joints(tmp_path / "dask" / f"{name}.npz"))
     assert by["walk1.txt"]["insoles_distance_m"] > 1.0
