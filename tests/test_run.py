@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -10,7 +11,7 @@ import textwrap
 import threading
 import time
 from pathlib import Path
-from typing import List, Tuple
+from typing import Callable, List, Tuple
 
 import numpy as np
 import pytest
@@ -67,6 +68,13 @@ class Proc:
                 raise AssertionError(f"no {count} x {text!r} in stderr:\n" + self.stderr)
             time.sleep(0.05)
 
+    def wait_until(self, ok: Callable[[str], bool], timeout: float = 30) -> None:
+        deadline = time.monotonic() + timeout
+        while not any(ok(line) for _, line in list(self.lines)):
+            if time.monotonic() > deadline or self.p.poll() is not None:
+                raise AssertionError("the awaited line never came in stderr:\n" + self.stderr)
+            time.sleep(0.05)
+
     def finish(self, timeout: float = 30) -> int:
         rc = self.p.wait(timeout=timeout)
         self._thread.join(timeout=5)
@@ -119,7 +127,9 @@ def test_live_session_to_ring_and_files_stops_cleanly_on_sigterm(bundles: dict, 
                 "--ring", name, "--ring-capacity", "8192", "--record", str(record),
                 *[a for p in out.values() for a in ("-o", str(p))]])
     try:
-        run.wait_for("windows/s", count=3)  # three status lines: > 2 s of streaming at 8x
+        # at least 200 poses out (a status line says how many), however busy this machine is
+        run.wait_until(lambda line: int(re.search(r"poses (\d+)", line).group(1)) >= 200 if "poses " in line
+                       else False, timeout=120)
         assert record.with_name("session.txt.partial").exists() and not record.exists()
         run.p.send_signal(signal.SIGTERM)
         assert run.finish(timeout=20) == 0, run.stderr
@@ -163,10 +173,16 @@ def test_live_session_to_ring_and_files_stops_cleanly_on_sigterm(bundles: dict, 
                             capture_output=True, text=True, timeout=60)
     assert replay.returncode == 0, replay.stderr
     again = np.load(tmp_path / "replay.npz")
-    np.testing.assert_array_equal(again["insole"], npz["insole"])
-    np.testing.assert_array_equal(again["t"], npz["t"])
-    np.testing.assert_array_equal(again["global_joints"], npz["global_joints"])
-    np.testing.assert_array_equal(load_input(record).frames.features, npz["insole"])
+    # Stopping bounds the work left: frames received past one more window are recorded but not
+    # reconstructed, and the summary says how many. The recording holds exactly those frames more.
+    behind = re.search(r"the last (\d+) frames were not reconstructed", text)
+    unreconstructed = int(behind.group(1)) if behind else 0
+    assert len(again["insole"]) == F + unreconstructed, text
+    np.testing.assert_array_equal(again["insole"][:F], npz["insole"])
+    np.testing.assert_array_equal(again["t"][:F], npz["t"])
+    np.testing.assert_array_equal(load_input(record).frames.features[:F], npz["insole"])
+    if not unreconstructed:  # the same clip end, so the same poses (model, steps, seed from its header)
+        np.testing.assert_array_equal(again["global_joints"], npz["global_joints"])
 
 
 def test_falling_behind_lowers_the_steps_and_sigint_stops_cleanly(bundles: dict, walk: Path,
