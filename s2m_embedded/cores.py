@@ -26,7 +26,7 @@ from .errors import S2MError
 
 CACHE_VERSION = 1
 MAX_AGE_S = 24 * 3600.0  # a board's other load changes; a day-old figure is measured again
-ROUNDS = 5
+ROUNDS = 3  # 8 live steps in all with the warm-ups: about 5 s with the reference BLAS on x86
 
 
 def cache_path() -> Path:
