@@ -39,6 +39,10 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, metavar="N",
                         help="cores for the network (default: $S2M_THREADS, else one or all, whichever is measured "
                              "faster)")
+    parser.add_argument("--hop", type=int, metavar="H",
+                        help="frames between windows, 1..W/2: each window inpaints its first W - H frames from the "
+                        "one before and emits its last H (default W/2 = 50, the authors'; a --record file's own "
+                        "hop). Smaller: poses sooner after their insole frames, W/H windows of work per W frames")
     add_contact_argument(parser)
 
 
@@ -84,12 +88,13 @@ def model_path(arg: Optional[str], recorded: Optional[str] = None) -> Path:
 
 
 def resolve_sampling(args: argparse.Namespace, model: Model, header: Optional[Dict[str, str]] = None) -> None:
-    """Fill --sampler/--w/--seed/--steps left unset: from a session's header (so a replay repeats the
-    live run), else the model bundle's recommended steps and sampler (bundle.recommended_sampling),
-    guidance 1 and seed 0; then check them against the model."""
+    """Fill --sampler/--w/--seed/--steps/--hop left unset: from a session's header (so a replay repeats
+    the live run), else the model bundle's recommended steps and sampler (bundle.recommended_sampling),
+    guidance 1, seed 0 and hop W/2; then check them against the model."""
     header = header or {}
     defaults = {"sampler": ("Sampler", str, model.default_sampler), "w": ("Guidance", float, 1.0),
-                "seed": ("Seed", int, 0), "steps": ("Steps", int, model.default_steps)}
+                "seed": ("Seed", int, 0), "steps": ("Steps", int, model.default_steps),
+                "hop": ("Hop", int, model.window // 2)}
     for name, (key, kind, default) in defaults.items():
         if getattr(args, name) is not None:
             continue
@@ -106,10 +111,14 @@ def resolve_sampling(args: argparse.Namespace, model: Model, header: Optional[Di
 
 
 def check_sampling_args(args: argparse.Namespace, model: Model) -> None:
-    """--steps and --w against the model."""
+    """--steps, --hop and --w against the model."""
     T = model.diffusion_steps
     if args.steps is not None and not 1 <= args.steps <= T:
         raise S2MError(f"--steps {args.steps}: this model's chain has {T} steps; give 1..{T}")
+    W = model.window
+    hop = getattr(args, "hop", None)
+    if hop is not None and not 1 <= hop <= W // 2:
+        raise S2MError(f"--hop {hop}: this model's window is {W} frames; give 1..{W // 2} (frames between windows)")
     if not (math.isfinite(args.w) and args.w >= 0):
         raise S2MError(f"--w {args.w}: give a guidance weight >= 0 (1 = conditioned only)")
 

@@ -107,7 +107,7 @@ def _config(args: argparse.Namespace, model: Model, model_file: Path, data: Repl
         "command": "s2m replay", "version": __version__, "source": str(args.recording), "source_kind": data.kind,
         "model": str(model_file), "model_name": model.config.get("name"), "normalizer_id": model.normalizer.id,
         "window": model.window, "diffusion_T": model.diffusion_steps, "steps": steps, "sampler": args.sampler,
-        "w": args.w, "seed": args.seed, "vertical_th": bool(args.vertical_th), "gain": data.gain,
+        "w": args.w, "seed": args.seed, "hop": args.hop, "vertical_th": bool(args.vertical_th), "gain": data.gain,
         "calibration_s": data.calibration_s, "fps": FPS,
         "frames": len(data.frames), "dropped_frames": data.frames.dropped,
         "held_frames": data.frames.held, "events": len(data.events), "contact": args.contact,
@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     if args.view is not None and args.pace == 0:
         args.pace = 1.0  # at once, a browser would see only the last pose
         print("s2m replay: --view: poses published at real time (--pace 1)", file=err)
-    total_windows = len(plan_windows(F, W))
+    total_windows = len(plan_windows(F, W, args.hop))
     progress = Progress(total_windows, err, "s2m replay", enabled=not args.quiet and args.view is None)
     frames = data.frames
     events = event_records(data.events, frames.t_s, FPS) if data.events else None
@@ -173,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         motion = reconstruct_windows(model, frames.features, steps=args.steps, sampler=args.sampler, w=args.w,
                                      seed=args.seed, vertical_th=args.vertical_th, on_poses=on_poses,
-                                     contact=args.contact == "on", raw_parts=raw_parts)
+                                     contact=args.contact == "on", raw_parts=raw_parts, hop=args.hop)
     except BaseException:
         abort_all(sinks)
         if net is not None:
@@ -196,8 +196,8 @@ def run(args: argparse.Namespace) -> int:
     written = files.close()
     duration = F / FPS
     print(f"s2m replay: {path.name}: {F} frames ({duration:.2f} s at 30 Hz), {motion.info['windows']} windows "
-          f"x {steps} steps ({args.sampler}, w {args.w:g}) in {wall:.2f} s = {duration / max(wall, 1e-9):.1f}x "
-          f"real time", file=err)
+          f"x {steps} steps ({args.sampler}, w {args.w:g}, hop {args.hop}) in {wall:.2f} s = "
+          f"{duration / max(wall, 1e-9):.1f}x real time", file=err)
     print(f"s2m replay: {distance_line(path, data.kind, motion.root)}", file=err)
     if frames.dropped or frames.held:
         print(f"s2m replay: input: {frames.dropped} frames dropped (an insole that never sent), "

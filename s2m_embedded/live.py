@@ -1,26 +1,35 @@
 """A live session's reconstruction: its sampler steps can be lowered while it runs.
 
-Falling behind. A window of W frames is due every hop = W/2 frames: the budget per window is
-hop / (30 Hz x the input's pace), 1.67 s for W = 100 live (the pace, source seconds per wall
-second, is measured on the samples' clock: an accelerated simulation has less time). When the
-last windows took more than 90% of that budget (their mean), or more than two hops of frames wait
-and that backlog grows, twice in a row (or one window took over 1.5 budgets), `StepGovernor`
-says to lower the sampler steps for the next windows to about 70% of the budget (never below its
-minimum; never raised again in the session). `AdaptiveReconstructor` then starts a new
-Reconstructor with the fewer steps: it is first run on the last W frames already published (its
-output there is discarded, only its root is aligned to the published one), so the inpainting
-chain restarts one window back. At the minimum steps the governor only reports that the latency
-grows; no frame is ever skipped.
+Falling behind. A window of W frames is due every hop h frames (W/2 unless `s2m run --hop`): the
+budget per window is h / (30 Hz x the input's pace), 1.67 s for W = 100, h = 50 live (the pace,
+source seconds per wall second, is measured on the samples' clock: an accelerated simulation has
+less time). When the last windows took more than 90% of that budget (their mean), or more than
+two hops of frames wait and that backlog grows, twice in a row (or one window took over 1.5
+budgets), `StepGovernor` says to lower the sampler steps for the next windows to about 70% of
+the budget (never below its minimum; never raised again in the session). `AdaptiveReconstructor`
+then starts a new Reconstructor with the fewer steps: it is first run on the last W frames
+already published (its output there is discarded, only its root is aligned to the published
+one), so the inpainting chain restarts one window back. At the minimum steps the governor only
+reports that the latency grows; no frame is ever skipped.
+
+A latency target (`s2m run --latency SECONDS`, the mean frame-to-pose latency of status.py): a
+frame waits on average (h - 1) / 2 frames for its window, then the window's computation, so
+`choose_setting` picks the hop and steps from the seconds a window takes on this machine
+(`measure_window_s`, a few windows at two step counts at start-up); while running, the window
+budget is also capped at what the target leaves after that wait (live_session.window_budget),
+so the governor lowers the steps when the machine gets slower.
 """
 from __future__ import annotations
 
 import collections
-from typing import Any, Deque, Dict, List, Optional, Tuple
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Deque, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from .model import Model
-from .sequence import Motion, Reconstructor
+from .sequence import FPS, Motion, Reconstructor
 
 F32 = np.float32
 BEHIND_FRACTION = 0.9  # a window taking more of its budget than this is "behind"
@@ -38,9 +47,10 @@ class AdaptiveReconstructor:
     """
 
     def __init__(self, model: Model, *, steps: Optional[int], sampler: str, w: float, seed: int,
-                 vertical_th: bool) -> None:
+                 vertical_th: bool, hop: Optional[int] = None) -> None:
         self.model = model
-        self._options: Dict[str, Any] = {"sampler": sampler, "w": w, "seed": seed, "vertical_th": vertical_th}
+        self._options: Dict[str, Any] = {"sampler": sampler, "w": w, "seed": seed, "vertical_th": vertical_th,
+                                         "hop": hop}
         self._rec = Reconstructor(model, steps=steps, **self._options)
         self._base = 0  # session frame of the current reconstructor's frame 0
         self._skip_until = 0  # session frames below this were published by an earlier reconstructor
@@ -60,9 +70,13 @@ class AdaptiveReconstructor:
     def window(self) -> int:
         return self.model.window
 
+    @property
+    def hop(self) -> int:
+        return self._rec.hop
+
     def frames_needed(self) -> int:
         """Frames still to push before the next window runs."""
-        next_end = self.window if self.emitted == 0 else self.emitted + self.window // 2
+        next_end = self.window if self.emitted == 0 else self.emitted + self.hop
         return max(1, next_end - self.received)
 
     def push(self, frames: np.ndarray) -> Motion:
@@ -90,8 +104,8 @@ class AdaptiveReconstructor:
         parts = []
         first = min(len(frames), W if E else len(frames))
         parts.append(self.push(frames[:first]))  # the priming window (all published already)
-        for lo in range(first, len(frames), W // 2):
-            parts.append(self.push(frames[lo: lo + W // 2]))
+        for lo in range(first, len(frames), self.hop):
+            parts.append(self.push(frames[lo: lo + self.hop]))
         return _join(parts, self.emitted)
 
     def _adopt(self, m: Motion) -> Motion:
@@ -161,3 +175,79 @@ class StepGovernor:
         self.cooldown = COOLDOWN_WINDOWS
         self._recent.clear()  # times at the old step count say nothing about the new one
         return self.steps
+
+
+# ---- a latency target: hop and steps from a measurement at start-up ------------------------------
+
+@dataclass(frozen=True)
+class Setting:
+    """The hop and steps chosen for a latency target, with what they are expected to give."""
+
+    hop: int
+    steps: int
+    window_s: float  # expected time of one window at these steps
+    mean_latency_s: float  # expected frame-to-pose latency: (hop - 1) / 2 frames of wait + window_s
+    max_latency_s: float  # (hop - 1) frames + window_s
+    met: bool  # both the target and keeping up (window_s <= TARGET_FRACTION of the hop's time)
+
+
+def measure_window_s(model: Model, steps: Sequence[int], repeats: int = 2) -> Dict[int, float]:
+    """Seconds one live (inpainted) window takes at each step count on this machine: the best of
+    `repeats` windows, after one untimed window (which also pays the first-use costs)."""
+    W = model.window
+    n = model.normalizer
+    rng = np.random.default_rng(0)
+    frames = (n.insoles_mean + n.insoles_std * rng.standard_normal((W + repeats, 50))).astype(F32)
+    out = {}
+    for s in steps:
+        rec = Reconstructor(model, steps=s, hop=1)
+        rec.push(frames[:W])
+        best = float("inf")
+        for k in range(repeats):
+            t0 = time.perf_counter()
+            rec.push(frames[W + k: W + k + 1])
+            best = min(best, time.perf_counter() - t0)
+        out[int(s)] = best
+    return out
+
+
+def window_time_model(measured: Dict[int, float]) -> Callable[[int], float]:
+    """steps -> seconds per window, a + b x steps through the measured points (their least squares)."""
+    s = np.array(sorted(measured), float)
+    t = np.array([measured[int(k)] for k in s])
+    if len(s) == 1:
+        per_step, fixed = t[0] / s[0], 0.0
+    else:
+        per_step, fixed = np.polyfit(s, t, 1)
+        per_step = max(float(per_step), 1e-6)
+        fixed = max(float(fixed), 0.0)
+    return lambda steps: fixed + per_step * steps
+
+
+def choose_setting(window_s: Callable[[int], float], latency_s: float, W: int, max_steps: int, min_steps: int,
+                   hop: Optional[int] = None, steps: Optional[int] = None) -> Setting:
+    """The hop and steps for a mean frame-to-pose `latency_s`, given the seconds a window takes at
+    each step count: the most steps (up to max_steps, at least min_steps) for which a hop of
+    1..W/2 both meets the target and keeps up with the input (a window in at most TARGET_FRACTION
+    of its hop's time, the governor's own margin), and of the hops that do, the middle one (as far
+    from falling behind as from missing the target). A given `hop` or `steps` is kept as it is.
+    When nothing meets the target: the fewest steps and the hop of the lowest latency that keeps up
+    (W/2 if none does), `met` False."""
+    half = W // 2
+    hops = [hop] if hop is not None else list(range(1, half + 1))
+    step_range = [steps] if steps is not None else list(range(max(1, max_steps), max(1, min(min_steps, max_steps)) - 1,
+                                                               -1))
+
+    def setting(h: int, s: int, met: bool) -> Setting:
+        ws = window_s(s)
+        return Setting(h, s, ws, (h - 1) / (2 * FPS) + ws, (h - 1) / FPS + ws, met)
+
+    for s in step_range:
+        ws = window_s(s)
+        ok = [h for h in hops if ws <= TARGET_FRACTION * h / FPS and (h - 1) / (2 * FPS) + ws <= latency_s]
+        if ok:
+            return setting(ok[len(ok) // 2], s, True)
+    s = step_range[-1]
+    ws = window_s(s)
+    keeping_up = [h for h in hops if ws <= TARGET_FRACTION * h / FPS]
+    return setting(keeping_up[0] if keeping_up else hops[-1], s, False)

@@ -30,7 +30,7 @@ from .live import AdaptiveReconstructor, StepGovernor
 from .outputs import FLAG_STEPS_CHANGED, contact_flags
 from .sequence import FPS, Motion
 from .session_file import SessionRecorder
-from .sinks import PoseSink
+from .sinks import PoseSink, RingSink
 from .status import Counters, Printer
 
 FLUSH_PERIOD_S = 1.0  # recording and output files are handed to the OS this often
@@ -82,7 +82,7 @@ class InputThread(threading.Thread):
             sample = self.source.get(timeout=0.05)
             now = time.monotonic()
             if sample is not None:
-                self._take(sample)
+                self._take(sample, now)
                 last_sample, got_any = now, True
             elif self.idle_exit_s is not None and got_any and now - last_sample > self.idle_exit_s:
                 self.ended_idle = True
@@ -91,8 +91,11 @@ class InputThread(threading.Thread):
                 self.recorder.flush()
                 last_flush = now
 
-    def _take(self, sample: Sample) -> None:
+    def _take(self, sample: Sample, arrived: Optional[float] = None) -> None:
+        """One sample; `arrived` is when the source handed it over (the frames it completes carry
+        that time, from which their latency counts)."""
         c = self.counters
+        arrived = time.monotonic() if arrived is None else arrived
         t = int(sample.t_us)
         last = self._last_t.get(sample.side)
         if (last is not None and t <= last) or (self.recorder is not None and not self.recorder.add(sample)):
@@ -100,11 +103,11 @@ class InputThread(threading.Thread):
                 c.refused += 1
             return
         self._last_t[sample.side] = t
-        c.mark_clock(time.monotonic(), t)
+        c.mark_clock(arrived, t)
         with c.lock:
             c.samples += 1
             c.samples_by_side[sample.side] = c.samples_by_side.get(sample.side, 0) + 1
-        self._emit(self.pipeline.push(sample), time.monotonic())
+        self._emit(self.pipeline.push(sample), arrived)
 
     def _emit(self, made: List[ModelFrame], now: float) -> None:
         if not made:
@@ -146,11 +149,18 @@ class Publisher:
             motion = self.stage.process(motion, insole)
             flags |= contact_flags(motion)
         motion = self.floor.place(motion)  # after the contact stage, which puts planted feet near 0 itself
+        in_ring: Optional[float] = None
         for sink in self.sinks:
             sink.write(motion, t, flags, insole)
+            if in_ring is None and isinstance(sink, RingSink):
+                in_ring = time.monotonic()
         now = time.monotonic()
+        # frame-to-pose latency (status.py): the completing sample's arrival -> the pose in the ring
+        # (without a ring: in every output)
+        done = now if in_ring is None else in_ring
+        latencies = [done - arrived for _, arrived in taken]
         with self.counters.lock:
-            self.counters.latencies.extend(now - ready for _, ready in taken)
+            self.counters.add_latencies(latencies, first_frame=motion.start)
             self.counters.poses += n
         self.published += n
         if now - self._last_flush > FLUSH_PERIOD_S:
@@ -159,12 +169,27 @@ class Publisher:
             self._last_flush = now
 
 
+def window_budget(hop: int, speed: float, latency: Optional[float] = None) -> float:
+    """Seconds a window may take: its hop of input at `speed` x real time, and with a mean
+    `latency` target also no more than the target less the mean wait (hop - 1) / 2 frames."""
+    budget = hop / (FPS * speed)
+    if latency is not None:
+        left = latency - (hop - 1) / (2 * FPS * speed)
+        if left > 0:
+            budget = min(budget, left)
+    return budget
+
+
 def run_session(recon: AdaptiveReconstructor, governor: StepGovernor, frames: queue.Queue[Any],
                 publisher: Publisher, counters: Counters, printer: Printer, stop: threading.Event,
-                duration: Optional[float], t_start: float) -> None:
-    """The main loop: frames in, one window per push, poses out, until the input thread ends."""
+                duration: Optional[float], t_start: float, latency: Optional[float] = None) -> None:
+    """The main loop: frames in, one window per push, poses out, until the input thread ends.
+
+    A window's time budget is its hop of input (h / (30 Hz x pace)); with a `latency` target
+    (seconds, mean frame-to-pose) it is at most what the target leaves after a frame's mean wait
+    for its window, (h - 1) / 2 frames, so the governor lowers the steps to keep the latency too."""
     backlog: Deque[Tuple[ModelFrame, float]] = collections.deque()
-    hop = recon.window // 2
+    hop = recon.hop
     last_floor_note = 0.0
     stop_limit: Optional[int] = None  # once stopping: frames past this one are not reconstructed
     while True:
@@ -201,7 +226,7 @@ def run_session(recon: AdaptiveReconstructor, governor: StepGovernor, frames: qu
             publisher.publish(motion)
             if not len(motion):
                 continue
-            budget = hop / (FPS * counters.speed())
+            budget = window_budget(hop, counters.speed(), latency)
             with counters.lock:
                 counters.windows += 1
                 counters.window_s.append(window_s)

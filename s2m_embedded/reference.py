@@ -215,20 +215,23 @@ def sample_step(sampler: str, T: int, timesteps: np.ndarray, k: int, x0: np.ndar
 
 
 # ---- whole sequences ---------------------------------------------------------------------
-def plan_windows(F: int, W: int) -> List[Tuple[int, int]]:
+def plan_windows(F: int, W: int, hop: Optional[int] = None) -> List[Tuple[int, int]]:
     """(first frame, inpainted frames) of each window covering F frames.
 
-    Windows overlap by half = W/2; the first is not inpainted. When a whole hop no longer fits,
-    the last window is [F - W, F), inpainted on its whole overlap with the previous one.
+    Each window starts `hop` frames (default W/2, 1..W/2) after the one before and is inpainted on
+    its first W - hop frames; the first is not inpainted. When a whole hop no longer fits, the last
+    window is [F - W, F), inpainted on its whole overlap with the previous one.
     """
+    hop = W // 2 if hop is None else hop
+    if not 1 <= hop <= W // 2:
+        raise S2MError(f"hop {hop} must be in 1..{W // 2}")
     if F < W:
         raise S2MError(f"insole sequence has {F} frames; the model needs at least one window of {W}")
-    half = W // 2
     plans, end = [(0, 0)], W
     while end < F:
-        if end + half <= F:
-            plans.append((end - half, half))
-            end += half
+        if end + hop <= F:
+            plans.append((end + hop - W, W - hop))
+            end += hop
         else:
             plans.append((F - W, W - (F - end)))
             end = F
@@ -240,7 +243,8 @@ Noise = Union[Callable[[int, int], np.ndarray], np.ndarray]
 
 def reconstruct_reference(manifest: Dict[str, Any], arrays: Arrays, insole_raw: np.ndarray, *,
                           steps: Optional[int] = None, sampler: str = "ddpm", w: float = 1.0, seed: int = 0,
-                          noise: Optional[Noise] = None, vertical_th: bool = False) -> Dict[str, np.ndarray]:
+                          noise: Optional[Noise] = None, vertical_th: bool = False,
+                          hop: Optional[int] = None) -> Dict[str, np.ndarray]:
     """A whole sequence, window after window: insole_raw [F, 50] dataset units -> exactly F poses.
 
     `manifest, arrays = bundle.read(path)`. Noise: `noise(window, k)` -> [W, 63] (k = 0 is the
@@ -267,7 +271,7 @@ def reconstruct_reference(manifest: Dict[str, Any], arrays: Arrays, insole_raw: 
     c_norm = ((raw - norm["insoles_mean"]) / norm["insoles_std"]).astype(F32)  # [F, 50]
     previous = np.empty((S, W, 63), F32)  # the previous window's x at each level, after inpainting
     out = []
-    for i, (start, overlap) in enumerate(plan_windows(len(raw), W)):
+    for i, (start, overlap) in enumerate(plan_windows(len(raw), W, hop)):
         c = c_norm[None, start: start + W]  # [1, W, 50]
         C = condition(arrays, c)  # once per window: it does not depend on t or x_t
         x = np.asarray(noise(i, 0), F32)[None].copy()  # x_T [1, W, 63]

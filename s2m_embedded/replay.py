@@ -18,13 +18,13 @@ from .sequence import Motion, Reconstructor
 def reconstruct_windows(model: Model, insole: np.ndarray, *, steps: Optional[int], sampler: str, w: float,
                         seed: int, vertical_th: bool,
                         on_poses: Callable[[Motion, int], None], contact: bool = False,
-                        raw_parts: Optional[List[Motion]] = None) -> Motion:
+                        raw_parts: Optional[List[Motion]] = None, hop: Optional[int] = None) -> Motion:
     """Reconstruct the whole sequence window by window; on_poses(new poses, windows done) after each.
 
     With `contact`, each window's poses go through the causal contact stage first (as `s2m run`
     does live); the network's own poses are appended to `raw_parts` when it is given."""
     W = model.window
-    rec = Reconstructor(model, steps=steps, sampler=sampler, w=w, seed=seed, vertical_th=vertical_th)
+    rec = Reconstructor(model, steps=steps, sampler=sampler, w=w, seed=seed, vertical_th=vertical_th, hop=hop)
     stage = ContactStage() if contact else None
     parts: List[Motion] = []
     windows = 0
@@ -41,9 +41,8 @@ def reconstruct_windows(model: Model, insole: np.ndarray, *, steps: Optional[int
         parts.append(part)
         on_poses(part, windows)
 
-    hop = W // 2
     # The first window needs W frames, each later one `hop` more: feed exactly that much per push.
-    edges = list(range(W, len(insole), hop))
+    edges = list(range(W, len(insole), rec.hop))
     start = 0
     for end in edges:
         emit(rec.push(insole[start:end]))
@@ -53,5 +52,5 @@ def reconstruct_windows(model: Model, insole: np.ndarray, *, steps: Optional[int
     emit(rec.flush())
     motion = Motion.concat(parts)
     motion.info = {"frames": len(motion), "windows": windows, "steps": rec.steps, "sampler": sampler, "w": w,
-                   "contact": "on" if contact else "off"}
+                   "hop": rec.hop, "contact": "on" if contact else "off"}
     return motion

@@ -1,20 +1,22 @@
 """Whole-sequence reconstruction: insole frames [F, 50] -> poses [F, 22, 3] (docs/authors-model.md §5).
 
-Windows of W frames overlap by half = W/2. Window i's first half is inpainted, at every noise
-level t, with window i-1's second half at that same level; the first window contributes all W
-frames, every later window its last half.
+Windows of W frames follow each other by a hop of h frames (1 <= h <= W/2; the authors' h = W/2 is
+the default). Window i's first W - h frames are inpainted, at every noise level t, with window
+i-1's last W - h frames at that same level (after window i-1's own inpainting); the first window
+contributes all W frames, every later window its last h. A smaller hop emits poses sooner after
+their insole frames (live latency) for more windows per second of input.
 
-The clip end. When F - W is not a multiple of half, the authors shift the last window to
+The clip end. When F - W is not a multiple of h, the authors shift the last window to
 [F - W, F) but still inpaint and emit it as if it were a regular one, so their output is longer
 than the input and its tail misaligned. Here the shifted last window is inpainted on its whole
 real overlap with the previous window (ov = W - r frames, r the frames not yet emitted) and
 emits exactly those r frames: always exactly F frames, aligned. Where F - W is a multiple of
-half this is the authors' loop exactly. F < W is refused (no padding policy guesses motion).
+h this is the authors' loop exactly. F < W is refused (no padding policy guesses motion).
 
 Offline, all windows advance together: at level t, window i's inpainted part is window i-1's
-x_t, so B windows are one batched network call per step (chunks of `batch` windows bound the
-memory; the previous chunk's last window carries its trajectory to the next). `Reconstructor`
-runs the same windows one at a time as frames arrive.
+x_t, whatever the hop, so B windows are one batched network call per step (chunks of `batch`
+windows bound the memory; the previous chunk's last window carries its trajectory to the next).
+`Reconstructor` runs the same windows one at a time as frames arrive.
 """
 from __future__ import annotations
 
@@ -115,20 +117,30 @@ class WindowPlan:
         return self.overlap
 
 
-def plan_windows(F: int, W: int) -> List[WindowPlan]:
-    """The windows covering F frames (F >= W), in order."""
+def check_hop(hop: Optional[int], W: int) -> int:
+    """The hop for a window of W frames: `hop`, or W/2 when None; 1..W/2 or an S2MError."""
+    if hop is None:
+        return W // 2
+    if not 1 <= int(hop) <= W // 2:
+        raise S2MError(f"hop {hop}: this model's window is {W} frames; give a hop of 1..{W // 2} frames "
+                       f"(W/2 = {W // 2} is the authors')")
+    return int(hop)
+
+
+def plan_windows(F: int, W: int, hop: Optional[int] = None) -> List[WindowPlan]:
+    """The windows covering F frames (F >= W), in order; consecutive ones `hop` frames apart (default W/2)."""
+    hop = check_hop(hop, W)
     if F < W:
         raise S2MError(
             f"insole sequence has {F} frames; the model needs at least one window of {W} frames "
             f"({W / FPS:.2f} s at 30 Hz): record longer"
         )
-    half = W // 2
     plans = [WindowPlan(0, 0, 0)]
     end = W
     while end < F:
-        if end + half <= F:
-            plans.append(WindowPlan(len(plans), end - half, half))
-            end += half
+        if end + hop <= F:
+            plans.append(WindowPlan(len(plans), end + hop - W, W - hop))
+            end += hop
         else:  # the last window, aligned to the clip end, overlapping the previous by W - r
             r = F - end
             plans.append(WindowPlan(len(plans), F - W, W - r))
@@ -186,11 +198,10 @@ class _Sampler:
         guided = self.w < 1.0
         x = np.stack([self.noise(p.index, 0) for p in plans]).astype(F32)
         traj = traj if traj is not None else Trajectory(self.steps, W)
-        regular = [b for b, p in enumerate(plans) if b > 0 and p.overlap == W // 2]
         # inpainted frames' predictions are overwritten before use: the network skips them
         keep_from = min(p.overlap for p in plans)
         for k, t in enumerate(self.sched.timesteps):
-            self._inpaint(x, plans, regular, carry, k)
+            self._inpaint(x, plans, carry, k)
             traj.put(k, x[-1])
             x0 = self._predict(x, int(t), cond, guided, keep_from, threads)
             z = np.stack([self.noise(p.index, k + 1) for p in plans])
@@ -198,15 +209,12 @@ class _Sampler:
         return x, traj
 
     @staticmethod
-    def _inpaint(x: np.ndarray, plans: Sequence[WindowPlan], regular: List[int],
-                 carry: Optional[Trajectory], k: int) -> None:
+    def _inpaint(x: np.ndarray, plans: Sequence[WindowPlan], carry: Optional[Trajectory], k: int) -> None:
         W = x.shape[1]
-        half = W // 2
-        if regular:  # reads only second halves, which are never written: safe in one go
-            idx = np.asarray(regular)
-            x[idx, :half] = x[idx - 1, half:]
-        for b, p in enumerate(plans):  # the first window of the chunk and the clip-end window
-            if p.overlap and b not in regular:
+        # In window order: with a hop below W/2 a window's source frames are themselves inpainted
+        # (from the window before), and must be so first.
+        for b, p in enumerate(plans):
+            if p.overlap:
                 src = x[b - 1] if b > 0 else carry.get(k)  # type: ignore[union-attr]
                 x[b, : p.overlap] = src[W - p.overlap:]
 
@@ -256,8 +264,11 @@ def _check_insole(insole_raw: np.ndarray, where: str = "insole") -> np.ndarray:
 
 def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = None, sampler: str = "ddpm",
                 w: float = 1.0, seed: int = 0, noise: Optional[NoiseSource] = None,
-                vertical_th: bool = False, batch: Optional[int] = None, contact: bool = False) -> Motion:
+                vertical_th: bool = False, batch: Optional[int] = None, contact: bool = False,
+                hop: Optional[int] = None) -> Motion:
     """Reconstruct a whole recorded sequence: insole_raw [F, 50] dataset units -> exactly F poses.
+
+    Windows `hop` frames apart (default W/2, the authors'; module docstring).
 
     The network's own output unless `contact` is set: then the contact stage (contact.py) plants the
     feet the insoles say are down, with reference forces from the whole clip.
@@ -273,7 +284,8 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
     batch = max(1, batch or model.call_windows)
     raw = _check_insole(insole_raw)
     W = model.window
-    plans = plan_windows(len(raw), W)
+    hop = check_hop(hop, W)
+    plans = plan_windows(len(raw), W, hop)
     c_norm = model.normalizer.normalize_insole(raw)
     windows = np.stack([c_norm[p.start: p.start + W] for p in plans])  # [n_windows, W, 50]
     core = _Sampler(model, steps, sampler, w, _make_noise(model, seed, noise))
@@ -332,7 +344,8 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
         n = W - p.emit_from
         check_window_output(_slice(motion, at, at + n), p.index)
         at += n
-    motion.info = {"frames": len(raw), "windows": len(plans), "steps": core.steps, "sampler": sampler, "w": w}
+    motion.info = {"frames": len(raw), "windows": len(plans), "steps": core.steps, "sampler": sampler, "w": w,
+                   "hop": hop}
     if contact:
         from .contact import apply_contact  # contact.py builds on this module's Motion
 
@@ -345,16 +358,18 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
 class Reconstructor:
     """Streaming reconstruction: `push(frames)` as insole frames arrive, `flush()` at the end.
 
-    Gives the same poses as `reconstruct` on the same input and noise: a window runs as soon as
-    its W frames are in; `flush` runs the clip-end window for the frames left over. With `contact`
+    Gives the same poses as `reconstruct` on the same input, noise and `hop`: a window runs as soon
+    as its W frames are in (the first after W frames, each later one `hop` frames after the one
+    before, emitting those `hop` frames); `flush` runs the clip-end window for the frames left over. With `contact`
     each window's new poses also go through the causal contact stage (contact.ContactStage, its
     state carried from window to window): no latency beyond the window itself.
     """
 
     def __init__(self, model: Model, *, steps: Optional[int] = None, sampler: str = "ddpm", w: float = 1.0,
                  seed: int = 0, noise: Optional[NoiseSource] = None, vertical_th: bool = False,
-                 contact: bool = False) -> None:
+                 contact: bool = False, hop: Optional[int] = None) -> None:
         self.model = model
+        self.hop = check_hop(hop, model.window)
         self.vertical_th = vertical_th
         self._contact = None
         if contact:
@@ -382,13 +397,13 @@ class Reconstructor:
         new = _check_insole(np.atleast_2d(frames), f"frames {self._received}..")
         self._buf = np.concatenate([self._buf, new])
         self._received += len(new)
-        W, half = self.model.window, self.model.window // 2
+        W, hop = self.model.window, self.hop
         out = []
         while True:
-            start = 0 if self._windows == 0 else self._emitted - half
+            start = 0 if self._windows == 0 else self._emitted + hop - W
             if self._received < start + W:
                 break
-            overlap = 0 if self._windows == 0 else half
+            overlap = 0 if self._windows == 0 else W - hop
             out.append(self._run(WindowPlan(self._windows, start, overlap)))
         return self._join(out)
 

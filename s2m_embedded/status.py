@@ -1,9 +1,17 @@
 """A live session's shared counters and its status line on stderr (one a second).
 
 Status line fields: input sample rate (both insoles, and per side), frames per second, samples
-lost (sequence gaps, plus consumer overflows), windows per second, latency from a frame's last
-sample to its pose (mean and max over the last second), real-time margin (1 - window time /
+lost (sequence gaps, plus consumer overflows), windows per second, frame-to-pose latency (mean
+and max over the poses published in the last second), real-time margin (1 - window time /
 budget), current steps, poses published.
+
+Frame-to-pose latency of a pose: from the arrival of the insole sample that completed its 30 Hz
+frame (the moment the session's input thread took it from the source, whose reader threads hand
+samples over as soon as they are decoded) to the moment the pose is in the ring (written and
+visible to readers; without --ring, in every output). It holds the frame's wait for its window
+(up to hop - 1 frames), the window's computation, the contact stage and the ring write; not the
+device's or the wire's delay before the sample reached this process. The first window's frames
+wait for a whole window (W frames): the session summary's figures leave them out.
 """
 from __future__ import annotations
 
@@ -37,9 +45,22 @@ class Counters:
     window_s: List[float] = field(default_factory=list)  # since the last status line
     budget_s: float = float("nan")
     latencies: List[float] = field(default_factory=list)  # since the last status line
+    window: int = 0  # frames of the first window (left out of the session's latency figures)
+    latency_sum: float = 0.0  # the session's, past the first window
+    latency_n: int = 0
+    latency_max: float = 0.0
     clock_marks: Deque[Tuple[float, int]] = field(default_factory=collections.deque)  # (wall s, sample µs)
     steps: int = 0
     unreconstructed: int = 0  # frames received after a stop beyond the last window (in --record only)
+
+    def add_latencies(self, latencies: List[float], first_frame: int) -> None:
+        """Latencies of the poses of frames first_frame.. (holding `lock`)."""
+        self.latencies.extend(latencies)
+        later = latencies[max(0, self.window - first_frame):]
+        if later:
+            self.latency_sum += float(sum(later))
+            self.latency_n += len(later)
+            self.latency_max = max(self.latency_max, float(max(later)))
 
     def mark_clock(self, wall_s: float, t_us: int) -> None:
         """Note the source clock against the wall clock (at most every 50 ms, the last CLOCK_SPAN_S)."""

@@ -1,0 +1,148 @@
+"""The hop between windows: plans, the fast runtime against the NumPy reference, streaming against
+offline, and `--hop` on the command line. Tiny random bundles, no torch."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from s2m_embedded import S2MError, blas, bundle, load_model
+from s2m_embedded import reference as ref
+from s2m_embedded.live import AdaptiveReconstructor
+from s2m_embedded.random_bundle import model_config, random_bundle
+from s2m_embedded.sequence import Motion, Reconstructor, plan_windows, reconstruct
+
+F32 = np.float32
+SEQ_TOL = 1e-5  # as tests/test_reference.py: a sampled sequence within 1e-5 of its largest value
+CLI = [sys.executable, "-m", "s2m_embedded.cli"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _blas_one_thread():
+    with blas.single_threaded():
+        yield
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """W 12 (hops 1..6), T 9, weights large enough that every part of the network matters."""
+    config = model_config(hidden_dim=24, num_layers=1, transformer_n_heads=3, transformer_d_ff=40, input_T=12,
+                          diffusion_T=9)
+    path = random_bundle(tmp_path_factory.mktemp("hop") / "m.s2m.npz", config, seed=4, scale=0.2,
+                         random_normalizer=True)
+    manifest, arrays = bundle.read(path)
+    return path, manifest, arrays, load_model(path, threads=1)
+
+
+def _raw(manifest, frames: int, seed: int) -> np.ndarray:
+    n = manifest["normalizer"]
+    rng = np.random.default_rng(seed)
+    return (np.asarray(n["insoles_mean"]) + np.asarray(n["insoles_std"]) * rng.standard_normal((frames, 50))
+            ).astype(F32)
+
+
+def _rel(got: np.ndarray, want: np.ndarray) -> float:
+    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
+    assert got.shape == want.shape
+    return float(np.abs(got - want).max() / max(1.0, np.abs(want).max()))
+
+
+def test_plans_cover_exactly_F_frames_for_every_hop() -> None:
+    for W in (8, 12, 100):
+        for hop in sorted({1, 2, 3, W // 4, W // 2 - 1, W // 2} - {0}):
+            for F in range(W, 3 * W + 5):
+                plans = plan_windows(F, W, hop)
+                assert ref.plan_windows(F, W, hop) == [(p.start, p.overlap) for p in plans], (W, hop, F)
+                assert plans[-1].start + W == F and sum(W - p.overlap for p in plans) == F
+                # every regular window is hop frames after the one before and inpaints W - hop
+                for a, b in zip(plans, plans[1:-1]):
+                    assert b.start - a.start == hop and b.overlap == W - hop
+                assert all(0 < p.overlap < W for p in plans[1:])
+    assert plan_windows(250, 100) == plan_windows(250, 100, 50)  # W/2 is the default
+
+
+@pytest.mark.parametrize("hop", [0, 7, -1, 13])
+def test_a_hop_outside_1_to_half_is_refused(small, hop: int) -> None:
+    _, manifest, _, model = small
+    with pytest.raises(S2MError, match="hop"):
+        plan_windows(40, 12, hop)
+    with pytest.raises(S2MError, match=r"1\.\.6"):
+        Reconstructor(model, hop=hop)
+    with pytest.raises(S2MError, match="hop"):
+        reconstruct(model, _raw(manifest, 30, 0), steps=2, hop=hop)
+
+
+@pytest.mark.parametrize("hop,F", [(1, 17), (2, 31), (3, 12), (4, 29), (5, 40), (6, 37)])
+def test_fast_equals_the_reference_for_every_hop(small, hop: int, F: int) -> None:
+    _, manifest, arrays, model = small
+    raw = _raw(manifest, F, seed=hop)
+    want = ref.reconstruct_reference(manifest, arrays, raw, steps=3, seed=hop, hop=hop)
+    for batch in (1, 2, 5):
+        got = reconstruct(model, raw, steps=3, seed=hop, hop=hop, batch=batch)
+        assert len(got) == F and got.info["hop"] == hop
+        assert _rel(got.poses_normalized, want["poses_normalized"]) <= SEQ_TOL, batch
+        assert _rel(got.global_joints, want["global_joints"]) <= SEQ_TOL, batch
+    if hop < 6 and F > 12:  # past one window the hop changes the poses (another chain), not only their count
+        other = ref.reconstruct_reference(manifest, arrays, raw, steps=3, seed=hop, hop=6)
+        assert _rel(other["poses_normalized"], want["poses_normalized"]) > 1e-3
+
+
+@pytest.mark.parametrize("hop", [1, 3, 5, 6])
+def test_streaming_equals_offline_for_every_hop(small, hop: int) -> None:
+    _, manifest, _, model = small
+    F = 47
+    raw = _raw(manifest, F, seed=20 + hop)
+    offline = reconstruct(model, raw, steps=3, sampler="ddim", w=0.6, seed=2, hop=hop, batch=3)
+    rec = Reconstructor(model, steps=3, sampler="ddim", w=0.6, seed=2, hop=hop)
+    parts, i = [], 0
+    for n in [1, 11, 2, 1, 7, 4, 30]:
+        part = rec.push(raw[i:i + n])
+        i += n
+        assert part.start == sum(len(p) for p in parts)
+        parts.append(part)
+        if i >= F:
+            break
+    parts.append(rec.flush())
+    live = Motion.concat(parts)
+    assert len(live) == F
+    assert _rel(live.poses_normalized, offline.poses_normalized) <= SEQ_TOL
+    assert _rel(live.global_joints, offline.global_joints) <= SEQ_TOL
+
+
+def test_a_window_emits_hop_frames_as_soon_as_they_are_in(small) -> None:
+    _, manifest, _, model = small
+    raw = _raw(manifest, 30, seed=1)
+    rec = AdaptiveReconstructor(model, steps=2, sampler="ddpm", w=1.0, seed=0, vertical_th=False, hop=2)
+    assert rec.hop == 2 and rec.frames_needed() == 12
+    assert len(rec.push(raw[:11])) == 0 and len(rec.push(raw[11:12])) == 12
+    assert rec.frames_needed() == 2
+    assert len(rec.push(raw[12:13])) == 0 and len(rec.push(raw[13:14])) == 2
+    # lowering the steps restarts the chain one window back and goes on with the same hop
+    rec.set_steps(1)
+    assert rec.emitted == 14 and rec.frames_needed() == 2
+    out = rec.push(raw[14:20])
+    assert (out.start, len(out)) == (14, 6)
+
+
+def test_replay_hop_option(small, tmp_path: Path) -> None:
+    path, manifest, _, model = small
+    raw = _raw(manifest, 40, seed=3)
+    src = tmp_path / "clip.npz"
+    np.savez(src, insole=raw)
+    out = tmp_path / "out.npz"
+    done = subprocess.run([*CLI, "replay", str(src), "--model", str(path), "--steps", "2", "--hop", "3",
+                           "--contact", "off", "--quiet", "-o", str(out)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    want = reconstruct(model, raw, steps=2, hop=3)
+    got = np.load(out)
+    shift = got["global_joints"] - want.global_joints  # the outputs stand on the floor: one vertical offset
+    np.testing.assert_allclose(shift, np.broadcast_to(shift[0, 0], shift.shape), atol=1e-5)
+    assert abs(shift[0, 0, 0]) < 1e-6 and abs(shift[0, 0, 2]) < 1e-6
+    assert '"hop": 3' in str(got["config"])
+    bad = subprocess.run([*CLI, "replay", str(src), "--model", str(path), "--hop", "7", "--quiet"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and "--hop 7" in bad.stderr, bad.stderr
