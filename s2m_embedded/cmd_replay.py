@@ -196,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
     written = files.close()
     duration = F / FPS
     print(f"s2m replay: {path.name}: {F} frames ({duration:.2f} s at 30 Hz), {motion.info['windows']} windows "
-          f"x {steps} steps ({args.sampler}, w {args.w:g}, hop {args.hop}) in {wall:.2f} s = "
+          f"x {steps} steps ({args.sampler}, w {args.w:g}), hop {args.hop}, in {wall:.2f} s = "
           f"{duration / max(wall, 1e-9):.1f}x real time", file=err)
     print(f"s2m replay: {distance_line(path, data.kind, motion.root)}", file=err)
     if frames.dropped or frames.held:

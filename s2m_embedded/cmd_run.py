@@ -52,7 +52,7 @@ from .cli_args import (
     resolve_sampling,
 )
 from .errors import S2MError
-from .live import AdaptiveReconstructor, StepGovernor
+from .live import AdaptiveReconstructor, StepGovernor, choose_setting, measure_window_s, window_time_model
 from .live_session import InputThread, Publisher, run_session
 from .model import load_model
 from .outputs import StreamingOutputs
@@ -83,6 +83,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-steps", type=int, default=1, metavar="N",
                         help="never lower the sampler steps below N when falling behind (default 1; "
                         "= --steps keeps them fixed)")
+    parser.add_argument("--latency", type=float, metavar="SECONDS",
+                        help="target mean frame-to-pose latency: picks --hop and --steps (those not given) that meet "
+                        "it on this machine from a short measurement at start-up, and lets the step governor keep "
+                        "it (the status line's latency; the choice is printed)")
     parser.add_argument("--duration", type=float, metavar="SECONDS", help="stop after SECONDS")
     parser.add_argument("--idle-exit", type=float, metavar="SECONDS",
                         help="stop when no sample arrived for SECONDS (e.g. a finished simulation)")
@@ -117,8 +121,28 @@ def _warm_up(model: Any) -> None:
     Reconstructor(model, steps=1).push(np.ascontiguousarray(frames))
 
 
+def _choose_for_latency(args: argparse.Namespace, model: Any, given: Dict[str, Optional[int]],
+                        printer: Printer) -> None:
+    """--latency: time a few windows, then set args.hop and args.steps (those not given; the
+    recommended steps are the most it will use) and say what was chosen."""
+    top = args.steps
+    points = sorted({max(1, min(2, top)), max(1, min(8, top))})
+    measured = measure_window_s(model, points)
+    choice = choose_setting(window_time_model(measured), args.latency, model.window, top, args.min_steps,
+                            hop=given["hop"], steps=given["steps"])
+    args.hop, args.steps = choice.hop, choice.steps
+    timing = ", ".join(f"{t:.3f} s at {s} steps" for s, t in sorted(measured.items()))
+    expect = (f"hop {choice.hop}, {choice.steps} steps: a window in ~{choice.window_s:.3f} s, latency "
+              f"~{choice.mean_latency_s:.3f} s mean, ~{choice.max_latency_s:.3f} s max")
+    if choice.met:
+        printer(f"latency target {args.latency:g} s: one window takes {timing} here; {expect}")
+    else:
+        printer(f"latency target {args.latency:g} s cannot be met here (one window takes {timing}); closest: "
+                f"{expect}")
+
+
 def _check_args(args: argparse.Namespace) -> None:
-    for name in ("duration", "idle_exit"):
+    for name in ("duration", "idle_exit", "latency"):
         value = getattr(args, name)
         if value is not None and not (math.isfinite(value) and value > 0):
             raise S2MError(f"--{name.replace('_', '-')} {value}: give a positive number of seconds")
@@ -140,7 +164,7 @@ def _meta(args: argparse.Namespace, spec: str, model_file: Path, steps: int, clo
     meta = {"Recorded by": f"s2m run {__version__}", "Start time": datetime.now().astimezone().isoformat(),
             "Source": spec, "Clock": clock, "Gain": repr(gain), "Calibration": repr(calibration_s),
             "Model": str(model_file), "Steps": str(steps),
-            "Sampler": args.sampler, "Seed": str(args.seed), "Guidance": repr(args.w)}
+            "Sampler": args.sampler, "Seed": str(args.seed), "Guidance": repr(args.w), "Hop": str(args.hop)}
     if source_kind(spec) == "serial":
         meta["Port"] = spec
     if args.port_right:
@@ -160,24 +184,28 @@ def run(args: argparse.Namespace) -> int:
     if blas.warning():
         print(blas.warning(), file=sys.stderr, flush=True)
     model = load_model(model_file, threads=args.threads)
+    given = {"hop": args.hop, "steps": args.steps}
     resolve_sampling(args, model)
     _warm_up(model)
+    printer = Printer(sys.stderr)
+    if args.latency is not None:
+        _choose_for_latency(args, model, given, printer)
     gain = DEFAULT_GAIN if args.gain is None else args.gain
     calibration_s = DEFAULT_CALIBRATION_S if args.calibration is None else args.calibration
     clock = args.clock or ("host" if args.port_right or source_kind(spec) == "i2c" else "device")
-    printer = Printer(sys.stderr)
     recon = AdaptiveReconstructor(model, steps=args.steps, sampler=args.sampler, w=args.w, seed=args.seed,
-                                  vertical_th=args.vertical_th)
+                                  vertical_th=args.vertical_th, hop=args.hop)
     governor = StepGovernor(recon.steps, args.min_steps)
     config: Dict[str, Any] = {
         "command": "s2m run", "version": __version__, "source": spec, "port_right": args.port_right,
         "clock": clock, "record": args.record, "model": str(model_file), "model_name": model.config.get("name"),
         "normalizer_id": model.normalizer.id, "window": model.window, "diffusion_T": model.diffusion_steps,
         "steps": recon.steps, "sampler": args.sampler, "w": args.w, "seed": args.seed,
-        "vertical_th": bool(args.vertical_th), "gain": gain, "calibration_s": calibration_s, "fps": FPS,
+        "hop": recon.hop, "latency_target_s": args.latency, "vertical_th": bool(args.vertical_th), "gain": gain,
+        "calibration_s": calibration_s, "fps": FPS,
         "source_kind": "live", "contact": args.contact,
     }
-    counters = Counters(steps=recon.steps)
+    counters = Counters(steps=recon.steps, window=model.window)
     stop = threading.Event()
     signalled: List[str] = []
 
@@ -226,14 +254,16 @@ def run(args: argparse.Namespace) -> int:
         status.extra = net.status if net is not None else None
         publisher = Publisher(sinks, counters, contact=args.contact == "on")
         inputs = spec + (f" + {args.port_right}" if args.port_right else "")
-        printer(f"{inputs} -> {model_file.name} (W {model.window}, {recon.steps} steps {args.sampler})"
+        printer(f"{inputs} -> {model_file.name} (W {model.window}, hop {recon.hop}, {recon.steps} steps "
+                f"{args.sampler})"
                 + (f" -> ring {ring.name!r}" if ring else "") + "; Ctrl-C to stop")
         for url, problem in (source.port_problems() if hasattr(source, "port_problems") else []):
             printer(f"waiting for {url}: {problem}; retrying (every 2 s at most)")
         reader.start()
         status.start()
         t_start = time.monotonic()
-        run_session(recon, governor, frames, publisher, counters, printer, stop, args.duration, t_start)
+        run_session(recon, governor, frames, publisher, counters, printer, stop, args.duration, t_start,
+                    latency=args.latency)
         reader.join()
         if recon.received >= model.window:
             last = recon.flush()
@@ -297,6 +327,10 @@ def _summary(printer: Printer, signalled: List[str], reader: InputThread, source
     printer(f"stopped ({why}) after {wall_s:.1f} s: {counters.samples} samples, {counters.frames} frames, "
             f"{publisher.published} poses ({publisher.published / FPS:.1f} s), {counters.windows} windows, "
             f"steps {steps}, drops {stats.drops + stats.overflows}, refused {counters.refused}")
+    if counters.latency_n:
+        printer(f"frame-to-pose latency {counters.latency_sum / counters.latency_n:.3f} s mean, "
+                f"{counters.latency_max:.3f} s max over {counters.latency_n} poses (hop {recon.hop}; "
+                f"the first window's {counters.window} frames left out)")
     note = stats.note() if hasattr(stats, "note") else ""  # a network source's bad-input and pace counts
     if note:
         where = source.ports[0] if getattr(source, "ports", None) else "input"

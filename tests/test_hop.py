@@ -2,6 +2,7 @@
 offline, and `--hop` on the command line. Tiny random bundles, no torch."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +12,8 @@ import pytest
 
 from s2m_embedded import S2MError, blas, bundle, load_model
 from s2m_embedded import reference as ref
-from s2m_embedded.live import AdaptiveReconstructor
+from s2m_embedded.live import AdaptiveReconstructor, choose_setting
+from s2m_embedded.live_session import window_budget
 from s2m_embedded.random_bundle import model_config, random_bundle
 from s2m_embedded.sequence import Motion, Reconstructor, plan_windows, reconstruct
 
@@ -146,3 +148,86 @@ def test_replay_hop_option(small, tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1 and "--hop 7" in bad.stderr, bad.stderr
+
+
+def test_choose_setting_meets_the_target_with_the_most_steps() -> None:
+    per_step = lambda s: 0.01 * s  # noqa: E731 - 10 ms a step, no fixed cost
+    c = choose_setting(per_step, 0.3, 100, max_steps=20, min_steps=1)
+    # 18 steps: 0.18 s a window keeps up from hop 8 (0.18 <= 0.7 x 8 / 30) and meets 0.3 s up to hop 8
+    assert (c.steps, c.hop, c.met) == (18, 8, True)
+    assert c.mean_latency_s == pytest.approx(7 / 60 + 0.18) and c.max_latency_s == pytest.approx(7 / 30 + 0.18)
+    wide = choose_setting(per_step, 0.5, 100, max_steps=20, min_steps=1)  # 20 steps: hops 9..19, the middle
+    assert (wide.steps, wide.hop) == (20, 14)
+    # and no hop meets both with more steps
+    for s in range(c.steps + 1, 21):
+        ws = per_step(s)
+        assert not any(ws <= 0.7 * h / 30 and (h - 1) / 60 + ws <= 0.3 for h in range(1, 51)), s
+    fixed = choose_setting(per_step, 0.3, 100, max_steps=20, min_steps=1, hop=5)
+    assert (fixed.hop, fixed.steps, fixed.met) == (5, 11, True)
+    assert choose_setting(per_step, 0.3, 100, 20, 1, steps=4).steps == 4
+
+
+def test_choose_setting_says_when_the_target_cannot_be_met() -> None:
+    slow = lambda s: 0.5 + 0.1 * s  # noqa: E731
+    c = choose_setting(slow, 0.3, 100, max_steps=20, min_steps=3)
+    assert not c.met and c.steps == 3
+    assert c.hop == 35  # the lowest-latency hop that still keeps up: 0.8 s <= 0.7 x 35 / 30
+    hopeless = choose_setting(lambda s: 5.0, 0.3, 100, 20, 1)
+    assert not hopeless.met and hopeless.hop == 50 and hopeless.steps == 1
+
+
+def test_window_budget_is_capped_by_the_latency_target() -> None:
+    assert window_budget(50, 1.0) == pytest.approx(50 / 30)
+    assert window_budget(50, 2.0) == pytest.approx(25 / 30)
+    assert window_budget(10, 1.0, latency=0.3) == pytest.approx(0.3 - 9 / 60)
+    assert window_budget(4, 1.0, latency=1.0) == pytest.approx(4 / 30)
+    assert window_budget(50, 1.0, latency=0.2) == pytest.approx(50 / 30)  # nothing left: the hop's budget
+
+
+def _simulate(seconds: float, speed: float):
+    sim = subprocess.Popen([*CLI, "simulate", "--synthetic", str(seconds), "--speed", str(speed)],
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    device = sim.stdout.readline().strip()
+    assert device.startswith("/dev/"), device
+    return sim, device
+
+
+def test_run_with_a_hop_replays_to_the_same_poses(small, tmp_path: Path) -> None:
+    path = small[0]
+    sim, device = _simulate(6, speed=1)
+    record, live = tmp_path / "session.txt", tmp_path / "live.npz"
+    try:
+        run = subprocess.run([*CLI, "run", "--model", str(path), "--port", device, "--steps", "2", "--min-steps", "2",
+                              "--hop", "2", "--idle-exit", "1.5", "--record", str(record), "-o", str(live)],
+                             capture_output=True, text=True, timeout=120)
+    finally:
+        sim.kill()
+    assert run.returncode == 0, run.stderr
+    assert "hop 2" in run.stderr and "frame-to-pose latency" in run.stderr, run.stderr
+    assert "Hop: 2" in record.read_text(encoding="utf-8")
+    replay = subprocess.run([*CLI, "replay", str(record), "--quiet", "-o", str(tmp_path / "replay.npz")],
+                            capture_output=True, text=True, timeout=120)
+    assert replay.returncode == 0, replay.stderr
+    a, b = np.load(live), np.load(tmp_path / "replay.npz")
+    assert '"hop": 2' in str(a["config"]) and '"hop": 2' in str(b["config"])
+    np.testing.assert_array_equal(a["global_joints"], b["global_joints"])
+
+
+def test_run_latency_target_picks_and_reports_hop_and_steps(small, tmp_path: Path) -> None:
+    path = small[0]
+    sim, device = _simulate(8, speed=1)
+    try:
+        run = subprocess.run([*CLI, "run", "--model", str(path), "--port", device, "--steps", "9", "--latency", "0.3",
+                              "--idle-exit", "1.5", "-o", str(tmp_path / "live.npz")],
+                             capture_output=True, text=True, timeout=120)
+    finally:
+        sim.kill()
+    assert run.returncode == 0, run.stderr
+    line = next(line for line in run.stderr.splitlines() if "latency target 0.3 s" in line)
+    assert "one window takes" in line and " at 2 steps" in line and " at 8 steps" in line, line
+    config = json.loads(str(np.load(tmp_path / "live.npz")["config"]))
+    assert config["latency_target_s"] == 0.3 and 1 <= config["hop"] <= 6 and 1 <= config["steps"] <= 9
+    assert f"hop {config['hop']}, {config['steps']} steps" in line, line
+    bad = subprocess.run([*CLI, "run", "--model", str(path), "--port", "/dev/null", "--latency", "0", "--discard"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--latency" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
