@@ -421,9 +421,12 @@ class Counters:
 
 
 def replay(samples: Sequence[Sample], ports: Dict[str, PtyPort], speed: float, faults: Faults,
-           seed: int, loop: bool, counters: Optional[Counters] = None) -> Counters:
+           seed: int, loop: bool, counters: Optional[Counters] = None,
+           send_log: Optional[TextIO] = None) -> Counters:
     """Send the samples at `speed` x real time (0: as fast as the host reads), counting into
-    `counters` (readable when an interrupt ends the replay), until the end or the host is gone."""
+    `counters` (readable when an interrupt ends the replay), until the end or the host is gone.
+    With `send_log`, one line `side t_us monotonic_s` for each sample sent: its device time and
+    when it was written to the port."""
     injector = FaultInjector(faults, seed)
     counters = Counters() if counters is None else counters
     unplugs = list(faults.unplugs)
@@ -462,6 +465,8 @@ def replay(samples: Sequence[Sample], ports: Dict[str, PtyPort], speed: float, f
             counters.faulted += 1
         elif port.host_ready() and port.send(wire):
             counters.sent += 1
+            if send_log is not None:
+                send_log.write(f"{sample.side} {sample.t_us} {time.monotonic():.6f}\n")
         else:
             counters.lost += 1
     return counters
@@ -485,6 +490,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--link", metavar="PATH", help="keep a symlink at PATH to the current device")
     parser.add_argument("--split", action="store_true", help="one port per insole (left, then right)")
     parser.add_argument("--loop", action="store_true", help="replay forever (until Ctrl-C)")
+    parser.add_argument("--send-log", metavar="FILE",
+                        help="write `side t_us monotonic_s` for every sample sent (serial device only): when each "
+                        "sample left, on the system's monotonic clock, for measuring a host's latency")
     parser.add_argument("--udp", metavar="HOST:PORT",
                         help="send the network stream of Moticon's software instead (UDP datagrams of text "
                              "records, as `s2m run --source udp://...` reads; see firmware_bridge/MOTICON.md)")
@@ -511,16 +519,19 @@ def run(args: argparse.Namespace) -> int:
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     counters = Counters()
     stopped = ""
+    send_log = open(args.send_log, "w", encoding="ascii") if args.send_log else None
     try:
         for port in ports.values():
             port.plug()
         try:
-            replay(samples, ports, args.speed, faults, args.seed, args.loop, counters)
+            replay(samples, ports, args.speed, faults, args.seed, args.loop, counters, send_log)
             for port in ports.values():
                 port.drain(DRAIN_TIMEOUT_S)
         except KeyboardInterrupt:
             stopped = "interrupted"
     finally:
+        if send_log is not None:
+            send_log.close()
         for port in ports.values():
             port.unplug()
         signal.signal(signal.SIGTERM, previous)
