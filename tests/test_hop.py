@@ -210,7 +210,12 @@ def test_run_with_a_hop_replays_to_the_same_poses(small, tmp_path: Path) -> None
     assert replay.returncode == 0, replay.stderr
     a, b = np.load(live), np.load(tmp_path / "replay.npz")
     assert '"hop": 2' in str(a["config"]) and '"hop": 2' in str(b["config"])
-    np.testing.assert_array_equal(a["global_joints"], b["global_joints"])
+    # A session that was behind when the input stopped leaves frames out; its last window is then
+    # the clip end of fewer frames. Up to that window the poses are the replay's, frame for frame.
+    n = len(a["global_joints"])
+    regular = n - (n - 12) % 2
+    assert n > 60 and (n == len(b["global_joints"]) or "not reconstructed" in run.stderr), run.stderr
+    np.testing.assert_array_equal(a["global_joints"][:regular], b["global_joints"][:regular])
 
 
 def test_run_latency_target_picks_and_reports_hop_and_steps(small, tmp_path: Path) -> None:
