@@ -8,6 +8,10 @@ a replay sees the live frames (`stream_frames`). That matters: when the two inso
 arrive skewed (two ports), the streaming orientation calibration and the resampler's decisions
 after a long silence depend on the arrival order, so only the arrival order reproduces the live
 frames exactly. `fill_gaps` is the batch form over a whole resampled sequence.
+
+A clock gap (no sample of either side for longer than max_clock_gap_s, MAX_CLOCK_GAP_S by default)
+is not filled: the resampler starts a new segment after it (resample.py) and its first frame's pose
+carries FLAG_INPUT_GAP, so no pose is made for the time in between, whatever the timestamps say.
 """
 from __future__ import annotations
 
@@ -18,7 +22,15 @@ import numpy as np
 
 from .features import FEATURES, FEATURES_PER_SIDE, SIDES, side_offset
 from .imu_frame import DEFAULT_CALIBRATION_S, DEFAULT_GAIN, WorldFrameStream
-from .resample import FLAG_INPUT_FILLED, FLAG_INPUT_HELD, Flag, FrameAssembler, Resampled
+from .resample import (
+    FLAG_INPUT_FILLED,
+    FLAG_INPUT_GAP,
+    FLAG_INPUT_HELD,
+    MAX_CLOCK_GAP_S,
+    Flag,
+    FrameAssembler,
+    Resampled,
+)
 from .samples import Sample
 
 FRAME_RATE = 30.0
@@ -30,7 +42,7 @@ class ModelFrame(NamedTuple):
 
     t_s: float
     features: np.ndarray  # [50] float32
-    flags: int  # FLAG_INPUT_FILLED | FLAG_INPUT_HELD
+    flags: int  # FLAG_INPUT_FILLED | FLAG_INPUT_HELD | FLAG_INPUT_GAP
 
 
 class GapFiller:
@@ -54,9 +66,10 @@ class GapFiller:
         self.dropped = 0  # frames without a side that never had a real frame
         self.held = 0  # frames with a side held (forwards or, at the start, backwards)
 
-    def push(self, t_s: float, features: np.ndarray, flags: Sequence[int]) -> List[ModelFrame]:
+    def push(self, t_s: float, features: np.ndarray, flags: Sequence[int], gap: bool = False) -> List[ModelFrame]:
+        """One resampled frame (`gap`: the first after a clock gap) -> the model frames it releases."""
         out = np.array(features, np.float32)  # [50]
-        pose_flags = 0
+        pose_flags = FLAG_INPUT_GAP if gap else 0
         unknown: List[int] = []
         for column, side in enumerate(SIDES):
             block = _block(side)
@@ -120,17 +133,19 @@ class FrameTable:
 def fill_gaps(resampled: Resampled) -> FrameTable:
     """GapFiller over a whole resampled sequence (batch-resampled exports)."""
     filler = GapFiller()
-    frames = [f for t, x, fl in zip(resampled.t_s, resampled.features, resampled.flags) for f in filler.push(t, x, fl)]
+    breaks = set(resampled.breaks)
+    frames = [f for k, (t, x, fl) in enumerate(zip(resampled.t_s, resampled.features, resampled.flags))
+              for f in filler.push(t, x, fl, k in breaks)]
     return frame_table(frames + filler.flush(), filler)
 
 
 def stream_frames(samples: Iterable[Sample], gain: float = DEFAULT_GAIN,
-                  calibration_s: float = DEFAULT_CALIBRATION_S) -> FrameTable:
+                  calibration_s: float = DEFAULT_CALIBRATION_S, max_clock_gap_s: float = MAX_CLOCK_GAP_S) -> FrameTable:
     """Model frames of samples in arrival order (a recording's): what FramePipeline gave live.
 
     The samples are consumed as they come (an iterator streams a file through), and the frames
     are kept as arrays only, about 210 bytes per 30 Hz frame."""
-    pipeline = FramePipeline(gain, calibration_s)
+    pipeline = FramePipeline(gain, calibration_s, max_clock_gap_s)
     table = _TableBuilder()
     for s in samples:
         table.extend(pipeline.push(s))
@@ -174,9 +189,10 @@ def frame_table(frames: Sequence[ModelFrame], filler: GapFiller) -> FrameTable:
 class FramePipeline:
     """Live samples (IMU frame) -> model frames: world frame, 30 Hz resampling, gap filling."""
 
-    def __init__(self, gain: float = DEFAULT_GAIN, calibration_s: float = DEFAULT_CALIBRATION_S) -> None:
+    def __init__(self, gain: float = DEFAULT_GAIN, calibration_s: float = DEFAULT_CALIBRATION_S,
+                 max_clock_gap_s: float = MAX_CLOCK_GAP_S) -> None:
         self.world = WorldFrameStream(gain=gain, calibration_s=calibration_s)
-        self.assembler = FrameAssembler(rate=FRAME_RATE, max_gap_s=MAX_GAP_S)
+        self.assembler = FrameAssembler(rate=FRAME_RATE, max_gap_s=MAX_GAP_S, max_clock_gap_s=max_clock_gap_s)
         self.filler = GapFiller()
 
     def push(self, sample: Sample) -> List[ModelFrame]:
@@ -193,4 +209,4 @@ class FramePipeline:
         return out + self._frames(self.assembler.flush()) + self.filler.flush()
 
     def _frames(self, frames: list) -> List[ModelFrame]:
-        return [m for f in frames for m in self.filler.push(f.t_s, f.features, f.flags)]
+        return [m for f in frames for m in self.filler.push(f.t_s, f.features, f.flags, f.gap)]

@@ -49,6 +49,9 @@ DEFAULT_CALIBRATION_S = 1.0
 DEFAULT_ACC_GATE_G = 0.2
 DEFAULT_RATE_GATE_DPS = 60.0
 DEFAULT_BIAS_GAIN = 0.05  # 1/s^2: the bias estimate follows drift over tens of seconds
+# Across a longer interval (a clock jump, a silent insole) the rate is unknown: the orientation is
+# kept rather than integrating a stale rate over it (the tilt correction takes over again).
+MAX_INTEGRATION_US = 5_000_000
 SOURCE_FRAMES = ("imu", "world")
 WORLD_UP: Vec = (0.0, 1.0, 0.0)
 NOMINAL_UP: Vec = (0.0, 0.0, 1.0)  # local frame: +Z reads +1 g on an insole lying flat (real exports)
@@ -221,7 +224,7 @@ class InsoleAttitude:
         if self._last_t_us is None or t_us > self._last_t_us:
             b = self.gyro_bias
             rate = (raw_rate[0] - b[0], raw_rate[1] - b[1], raw_rate[2] - b[2])
-            if self._last_t_us is not None:
+            if self._last_t_us is not None and t_us - self._last_t_us <= MAX_INTEGRATION_US:
                 self._integrate((t_us - self._last_t_us) * 1e-6, rate, a)
             self._last_t_us = t_us
             self._last_rate = rate

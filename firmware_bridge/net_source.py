@@ -50,12 +50,12 @@ import numpy as np
 from .errors import BridgeError
 from .features import FEATURES_PER_SIDE, SIDES
 from .opengo import column_key
-from .resample import SEQ_MODULO, Frame, FrameAssembler
+from .resample import MAX_CLOCK_GAP_S, SEQ_MODULO, Frame, FrameAssembler
 from .samples import Sample
 from .serial_source import DEFAULT_QUEUE, RESET_BACKSTEP_US, ClockMapper, SerialGap, SourceStats
 
 MAX_RECORD_BYTES = 8192  # 51 numbers take about 500 bytes
-MAX_JUMP_S = 5.0  # a timestamp this far ahead of the last one is a clock jump, not lost records
+MAX_JUMP_S = MAX_CLOCK_GAP_S  # a timestamp this far ahead of the last one is a clock jump, not lost records
 SILENCE_S = 0.5  # no record for this long counts as a silence
 BURST_WALL_S = 0.005  # records arriving within this of each other whose timestamps span more than
 BURST_SPAN_S = 0.25  # this are a burst (the network held them back and let them go at once)

@@ -16,6 +16,13 @@ sample at or after T, gap = t_b - t_a):
 - anything longer                      -> MISSING: NaN features, and a `Gap` is reported.
 Interpolation runs in float64 and is rounded once to float32.
 
+Segments. The clock is trusted only within limits: when no sample of either side comes for longer
+than max_clock_gap_s (a clock jump, or the device silent), the frames end at the last sample before
+the gap and a new segment starts at the first sample after it, with its own t0 (frame times go on
+on the source clock, skipping the gap). Nothing is made for the time in between, so a jump of any
+size costs no memory; the first frame of each later segment carries `gap` (pose flag
+FLAG_INPUT_GAP). Within a segment the rules above apply, edges included.
+
 Streaming (`FrameAssembler`) emits a frame as soon as both sides are decided at its time. A side
 that is silent is decided MISSING once the other side's newest sample is more than max_gap_s
 past the silent side's last one, so the assembler assumes samples of the two sides arrive in
@@ -50,6 +57,11 @@ class Flag(enum.IntEnum):
 # had a side interpolated across lost samples, or a silent side's last features held.
 FLAG_INPUT_FILLED = 1
 FLAG_INPUT_HELD = 2
+# The first frame after a clock gap: the frames before it belong to an earlier segment (bits 3-8 are
+# the contact stage's, bit 2 the sampler's step change).
+FLAG_INPUT_GAP = 1 << 9
+
+MAX_CLOCK_GAP_S = 5.0  # no sample of either side for longer: the frames skip the gap (module docstring)
 
 
 class Gap(NamedTuple):
@@ -67,6 +79,7 @@ class Frame:
     t_s: float
     features: np.ndarray  # [50] float32
     flags: Tuple[Flag, Flag]  # (left, right)
+    gap: bool = False  # the first frame of a segment after a clock gap
 
 
 class Resampled(NamedTuple):
@@ -76,6 +89,7 @@ class Resampled(NamedTuple):
     features: np.ndarray  # [F, 50] float32
     flags: np.ndarray  # [F, 2] uint8 Flag values, (left, right)
     gaps: List[Gap]
+    breaks: Tuple[int, ...] = ()  # frames that start a segment after a clock gap
 
 
 @dataclass(frozen=True)
@@ -92,12 +106,15 @@ class SideSeries:
                           np.zeros((0, FEATURES_PER_SIDE), np.float32))
 
 
-def check_rate(rate: float, max_gap_s: float) -> None:
-    """Refuse a non-positive output rate or a negative gap tolerance."""
+def check_rate(rate: float, max_gap_s: float, max_clock_gap_s: float = MAX_CLOCK_GAP_S) -> None:
+    """Refuse a non-positive output rate, a negative gap tolerance or a non-positive clock gap limit."""
     if not (np.isfinite(rate) and rate > 0):
         raise BridgeError(f"resampling rate {rate!r} Hz is not a positive number: pass e.g. rate=30.0")
     if not (np.isfinite(max_gap_s) and max_gap_s >= 0):
         raise BridgeError(f"max_gap_s {max_gap_s!r} is not a non-negative number: pass e.g. max_gap_s=0.2")
+    if not (np.isfinite(max_clock_gap_s) and max_clock_gap_s > 0):
+        raise BridgeError(f"max_clock_gap_s {max_clock_gap_s!r} is not a positive number of seconds: "
+                          f"pass e.g. max_clock_gap_s={MAX_CLOCK_GAP_S:g}")
 
 
 def frame_time_us(t0_us: int, k: Union[float, np.ndarray], rate: float) -> Union[float, np.ndarray]:
@@ -178,15 +195,42 @@ def sort_gaps(gaps: Iterable[Gap]) -> List[Gap]:
     return sorted(gaps, key=lambda g: (g.end_s, g.start_s, SIDES.index(g.side)))
 
 
+def _segment_bounds(left: SideSeries, right: SideSeries, max_clock_gap_us: int) -> List[Tuple[int, int]]:
+    """(first, last) sample time of each segment: runs of samples of either side without a longer gap."""
+    t = np.unique(np.concatenate([left.t_us, right.t_us]).astype(np.int64))
+    if len(t) == 0:
+        return []
+    cut = np.nonzero(np.diff(t) > max_clock_gap_us)[0]
+    firsts = np.concatenate([[0], cut + 1])
+    lasts = np.concatenate([cut, [len(t) - 1]])
+    return [(int(t[a]), int(t[b])) for a, b in zip(firsts, lasts)]
+
+
+def _segment_of(series: SideSeries, t0_us: int, t_end_us: int) -> SideSeries:
+    lo = int(np.searchsorted(series.t_us, t0_us, side="left"))
+    hi = int(np.searchsorted(series.t_us, t_end_us, side="right"))
+    return SideSeries(series.t_us[lo:hi], series.seq[lo:hi], series.values[lo:hi])
+
+
 def resample_series(left: SideSeries, right: SideSeries, rate: float = 30.0,
-                    max_gap_s: float = 0.2) -> Resampled:
-    """Batch resampling of both sides onto one `rate` Hz clock (see the module docstring)."""
-    check_rate(rate, max_gap_s)
-    starts = [int(s.t_us[0]) for s in (left, right) if len(s.t_us)]
-    if not starts:
+                    max_gap_s: float = 0.2, max_clock_gap_s: float = MAX_CLOCK_GAP_S) -> Resampled:
+    """Batch resampling of both sides onto one `rate` Hz clock per segment (see the module docstring)."""
+    check_rate(rate, max_gap_s, max_clock_gap_s)
+    bounds = _segment_bounds(left, right, int(round(max_clock_gap_s * 1e6)))
+    if not bounds:
         return Resampled(np.zeros(0), np.zeros((0, FEATURES), np.float32), np.zeros((0, 2), np.uint8), [])
-    t0_us = min(starts)
-    t_end_us = max(int(s.t_us[-1]) for s in (left, right) if len(s.t_us))
+    parts = [_resample_segment(_segment_of(left, t0, t1), _segment_of(right, t0, t1), t0, t1, rate, max_gap_s)
+             for t0, t1 in bounds]
+    if len(parts) == 1:
+        return parts[0]
+    starts = np.cumsum([0] + [len(p.t_s) for p in parts[:-1]])
+    return Resampled(np.concatenate([p.t_s for p in parts]), np.concatenate([p.features for p in parts]),
+                     np.concatenate([p.flags for p in parts]), sort_gaps(g for p in parts for g in p.gaps),
+                     tuple(int(k) for k in starts[1:]))
+
+
+def _resample_segment(left: SideSeries, right: SideSeries, t0_us: int, t_end_us: int, rate: float,
+                      max_gap_s: float) -> Resampled:
     max_gap_us = int(round(max_gap_s * 1e6))
     times = frame_times_us(t0_us, t_end_us, rate)
     features = np.empty((len(times), FEATURES), np.float32)
@@ -231,10 +275,11 @@ def series_from_samples(samples: Iterable[Sample]) -> Dict[str, SideSeries]:
     return out
 
 
-def resample_samples(samples: Iterable[Sample], rate: float = 30.0, max_gap_s: float = 0.2) -> Resampled:
+def resample_samples(samples: Iterable[Sample], rate: float = 30.0, max_gap_s: float = 0.2,
+                     max_clock_gap_s: float = MAX_CLOCK_GAP_S) -> Resampled:
     """Batch version of `FrameAssembler` over an iterable of samples (same frames, same gaps)."""
     per_side = series_from_samples(samples)
-    return resample_series(per_side["L"], per_side["R"], rate, max_gap_s)
+    return resample_series(per_side["L"], per_side["R"], rate, max_gap_s, max_clock_gap_s)
 
 
 class _SideHistory:
@@ -252,6 +297,10 @@ class _SideHistory:
         self.values.append(features)
         self.last_t_us = t_us
 
+    def restart(self) -> None:
+        """A new segment: no frame of it may use these samples (last_t_us still refuses older ones)."""
+        self.t_us, self.seq, self.values = [], [], []
+
     def prune_before(self, time_us: float) -> None:
         """Forget samples that no frame at or after `time_us` can need (keep the last one before)."""
         keep_from = max(0, bisect.bisect_right(self.t_us, time_us) - 1)
@@ -265,18 +314,22 @@ class FrameAssembler:
     Gives exactly the frames of `resample_samples` over the same samples (module docstring).
     """
 
-    def __init__(self, rate: float = 30.0, max_gap_s: float = 0.2) -> None:
-        check_rate(rate, max_gap_s)
+    def __init__(self, rate: float = 30.0, max_gap_s: float = 0.2, max_clock_gap_s: float = MAX_CLOCK_GAP_S) -> None:
+        check_rate(rate, max_gap_s, max_clock_gap_s)
         self.rate = float(rate)
         self.max_gap_s = float(max_gap_s)
+        self.max_clock_gap_s = float(max_clock_gap_s)
         self._max_gap_us = int(round(max_gap_s * 1e6))
+        self._max_clock_gap_us = int(round(max_clock_gap_s * 1e6))
         self._sides = {side: _SideHistory() for side in SIDES}
         self._t0_us: Optional[int] = None
         self._clock_us: Optional[int] = None  # newest sample time of either side
         self._next_frame = 0
         self._gaps: List[Gap] = []
         self._finished = False
+        self._gap_next = False  # the next frame starts a segment after a clock gap
         self.dropped = 0  # samples refused: duplicates, reordered, non-finite
+        self.clock_gaps: List[Tuple[float, float]] = []  # (last sample before, first after) in s
 
     @property
     def gaps(self) -> List[Gap]:
@@ -295,28 +348,39 @@ class FrameAssembler:
         if not accept_sample(t, features, history.last_t_us):
             self.dropped += 1
             return []
+        frames: List[Frame] = []
+        if self._clock_us is not None and t - self._clock_us > self._max_clock_gap_us:
+            frames = self._end_segment()
+            self.clock_gaps.append((self._clock_us / 1e6, t / 1e6))
+            for h in self._sides.values():
+                h.restart()
+            self._t0_us, self._clock_us, self._next_frame, self._gap_next = None, None, 0, True
         if self._t0_us is None:
             self._t0_us = t
-        previous = history.last_t_us if history.last_t_us is not None else self._t0_us
+        previous = history.t_us[-1] if history.t_us else self._t0_us
         if t - previous > self._max_gap_us:
             self._gaps.append(Gap(sample.side, previous / 1e6, t / 1e6))
         history.append(t, int(sample.seq), features)
         self._clock_us = t if self._clock_us is None else max(self._clock_us, t)
-        return self._emit(final=False)
+        return frames + self._emit(final=False)
 
     def flush(self) -> List[Frame]:
         """End of stream: decide the remaining frames up to the newest sample."""
         if self._finished:
             return []
-        frames = self._emit(final=True) if self._t0_us is not None else []
-        if self._t0_us is not None:
-            for side, history in self._sides.items():
-                last = history.last_t_us if history.last_t_us is not None else None
-                if last is None:
-                    self._gaps.append(Gap(side, self._t0_us / 1e6, self._clock_us / 1e6))
-                elif self._clock_us - last > self._max_gap_us:
-                    self._gaps.append(Gap(side, last / 1e6, self._clock_us / 1e6))
+        frames = self._end_segment() if self._t0_us is not None else []
         self._finished = True
+        return frames
+
+    def _end_segment(self) -> List[Frame]:
+        """The current segment's remaining frames, and its gaps at the end."""
+        frames = self._emit(final=True)
+        for side, history in self._sides.items():
+            last = history.t_us[-1] if history.t_us else None
+            if last is None:
+                self._gaps.append(Gap(side, self._t0_us / 1e6, self._clock_us / 1e6))
+            elif self._clock_us - last > self._max_gap_us:
+                self._gaps.append(Gap(side, last / 1e6, self._clock_us / 1e6))
         return frames
 
     def _emit(self, final: bool) -> List[Frame]:
@@ -329,7 +393,8 @@ class FrameAssembler:
             if any(d is None for d in decided):
                 break
             features = np.concatenate([values for values, _ in decided])
-            frames.append(Frame(time_us / 1e6, features, (decided[0][1], decided[1][1])))
+            frames.append(Frame(time_us / 1e6, features, (decided[0][1], decided[1][1]), self._gap_next))
+            self._gap_next = False
             self._next_frame += 1
             for history in self._sides.values():
                 history.prune_before(time_us)

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional
 
 from firmware_bridge.imu_frame import DEFAULT_CALIBRATION_S, DEFAULT_GAIN
+from firmware_bridge.resample import MAX_CLOCK_GAP_S
 
 from .contact import add_contact_argument
 from .errors import S2MError
@@ -67,6 +68,10 @@ def add_gain_argument(parser: argparse.ArgumentParser) -> None:
                         f"still to find which way is up (default {DEFAULT_CALIBRATION_S:g}; a --record file's own; "
                         "0 for a recording that starts in motion: the insoles are taken as lying flat). Those frames "
                         "get poses too, once the calibration is known")
+    parser.add_argument("--max-gap", type=float, metavar="SECONDS",
+                        help=f"a clock jump or silence of both insoles longer than this ends the frames there and "
+                        f"they go on after it, the first pose flagged (bit 9), nothing made in between (default "
+                        f"{MAX_CLOCK_GAP_S:g}; a --record file's own)")
 
 
 def model_path(arg: Optional[str], recorded: Optional[str] = None) -> Path:
@@ -142,6 +147,10 @@ def check_gain(args: argparse.Namespace) -> None:
     """--gain and --calibration (the IMU frame's settings)."""
     if args.gain is not None and not (math.isfinite(args.gain) and args.gain >= 0):
         raise S2MError(f"--gain {args.gain}: give a number >= 0")
+    max_gap = getattr(args, "max_gap", None)
+    if max_gap is not None and not (math.isfinite(max_gap) and 0 < max_gap <= 3600):
+        raise S2MError(f"--max-gap {max_gap}: give the seconds without samples that end a segment, over 0 and at "
+                       f"most 3600 (default {MAX_CLOCK_GAP_S:g})")
     calibration = getattr(args, "calibration", None)
     if calibration is not None and not (math.isfinite(calibration) and 0 <= calibration <= 60):
         raise S2MError(f"--calibration {calibration}: give the seconds of standing still at the start, 0..60 "

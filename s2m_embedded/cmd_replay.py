@@ -109,6 +109,7 @@ def _config(args: argparse.Namespace, model: Model, model_file: Path, data: Repl
         "window": model.window, "diffusion_T": model.diffusion_steps, "steps": steps, "sampler": args.sampler,
         "w": args.w, "seed": args.seed, "hop": args.hop, "vertical_th": bool(args.vertical_th), "gain": data.gain,
         "calibration_s": data.calibration_s, "fps": FPS,
+        "max_gap_s": data.max_gap_s, "clock_gaps": data.clock_gaps,
         "frames": len(data.frames), "dropped_frames": data.frames.dropped,
         "held_frames": data.frames.held, "events": len(data.events), "contact": args.contact,
     }
@@ -123,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.pace) and args.pace >= 0):
         raise S2MError(f"--pace {args.pace}: give a number >= 0 (times real time; 0 = as fast as possible)")
     network.check_args(args)
-    data = load_input(path, args.gain, args.calibration)
+    data = load_input(path, args.gain, args.calibration, args.max_gap)
     model_file = model_path(args.model, data.header.get("Model"))
     model = load_model(model_file, threads=args.threads)
     resolve_sampling(args, model, data.header)

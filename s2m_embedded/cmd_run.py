@@ -38,6 +38,7 @@ import numpy as np
 
 from firmware_bridge.frames import FramePipeline
 from firmware_bridge.imu_frame import DEFAULT_CALIBRATION_S, DEFAULT_GAIN
+from firmware_bridge.resample import MAX_CLOCK_GAP_S
 from firmware_bridge.sources import SampleSource, SourceOptions, check_source, open_source, source_kind
 
 from . import __version__, blas, network
@@ -160,9 +161,10 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 def _meta(args: argparse.Namespace, spec: str, model_file: Path, steps: int, clock: str,
-          gain: float, calibration_s: float) -> Dict[str, str]:
+          gain: float, calibration_s: float, max_gap_s: float) -> Dict[str, str]:
     meta = {"Recorded by": f"s2m run {__version__}", "Start time": datetime.now().astimezone().isoformat(),
             "Source": spec, "Clock": clock, "Gain": repr(gain), "Calibration": repr(calibration_s),
+            "Max gap": repr(max_gap_s),
             "Model": str(model_file), "Steps": str(steps),
             "Sampler": args.sampler, "Seed": str(args.seed), "Guidance": repr(args.w), "Hop": str(args.hop)}
     if source_kind(spec) == "serial":
@@ -192,6 +194,7 @@ def run(args: argparse.Namespace) -> int:
         _choose_for_latency(args, model, given, printer)
     gain = DEFAULT_GAIN if args.gain is None else args.gain
     calibration_s = DEFAULT_CALIBRATION_S if args.calibration is None else args.calibration
+    max_gap_s = MAX_CLOCK_GAP_S if args.max_gap is None else args.max_gap
     clock = args.clock or ("host" if args.port_right or source_kind(spec) == "i2c" else "device")
     recon = AdaptiveReconstructor(model, steps=args.steps, sampler=args.sampler, w=args.w, seed=args.seed,
                                   vertical_th=args.vertical_th, hop=args.hop)
@@ -203,7 +206,7 @@ def run(args: argparse.Namespace) -> int:
         "steps": recon.steps, "sampler": args.sampler, "w": args.w, "seed": args.seed,
         "hop": recon.hop, "latency_target_s": args.latency, "vertical_th": bool(args.vertical_th), "gain": gain,
         "calibration_s": calibration_s, "fps": FPS,
-        "source_kind": "live", "contact": args.contact,
+        "max_gap_s": max_gap_s, "source_kind": "live", "contact": args.contact,
     }
     counters = Counters(steps=recon.steps, window=model.window)
     stop = threading.Event()
@@ -242,14 +245,14 @@ def run(args: argparse.Namespace) -> int:
         if net is not None:
             sinks += net.after_ring
         recorder = SessionRecorder(args.record, _meta(args, spec, model_file, recon.steps, clock, gain,
-                                                      calibration_s),
+                                                      calibration_s, max_gap_s),
                                    report=lambda line: printer(f"error: {line}")) if args.record else None
         options = _source_options(args)
         options.clock = clock
         source = open_source(spec, options)
         frames: queue.Queue[Any] = queue.Queue()
-        reader = InputThread(source, FramePipeline(gain, calibration_s), recorder, frames, stop, counters,
-                             args.idle_exit)
+        reader = InputThread(source, FramePipeline(gain, calibration_s, max_gap_s), recorder, frames, stop,
+                             counters, args.idle_exit)
         status = StatusThread(counters, source, printer, status_done)
         status.extra = net.status if net is not None else None
         publisher = Publisher(sinks, counters, contact=args.contact == "on")

@@ -11,6 +11,8 @@ A recording is one of
   (their `insole` is the model input).
 
 Frames where an insole was silent are filled as `s2m run` does (firmware_bridge.frames.GapFiller).
+A clock gap (no sample of either insole for longer than `max_gap_s`) is skipped, as live: the
+frames go on after it, the first one flagged FLAG_INPUT_GAP (firmware_bridge.resample).
 """
 from __future__ import annotations
 
@@ -24,6 +26,7 @@ from firmware_bridge.features import FEATURES
 from firmware_bridge.frames import FrameTable, stream_frames
 from firmware_bridge.imu_frame import DEFAULT_CALIBRATION_S, DEFAULT_GAIN
 from firmware_bridge.opengo import Event, read_opengo
+from firmware_bridge.resample import FLAG_INPUT_GAP, MAX_CLOCK_GAP_S
 
 from . import bounded
 from .errors import S2MError
@@ -43,6 +46,12 @@ class ReplayInput:
     notes: List[str] = field(default_factory=list)
     header: Dict[str, str] = field(default_factory=dict)  # a session recording's header lines
     events: List[Event] = field(default_factory=list)  # an OpenGo export's marked events
+    max_gap_s: Optional[float] = None  # the clock gap that ends a segment (recordings of samples)
+
+    @property
+    def clock_gaps(self) -> int:
+        """Frames that start a segment after a clock gap."""
+        return int(np.count_nonzero(self.frames.flags & FLAG_INPUT_GAP))
 
 
 MAX_NPZ_INPUT_BYTES = 1 << 30  # 1 GiB: about 50 hours of 30 Hz insole frames with their poses
@@ -78,7 +87,8 @@ def _load_npz(path: Path) -> ReplayInput:
     return ReplayInput(FrameTable(t, insole, flags), "npz", truth)
 
 
-def load_input(path: Path, gain: Optional[float] = None, calibration_s: Optional[float] = None) -> ReplayInput:
+def load_input(path: Path, gain: Optional[float] = None, calibration_s: Optional[float] = None,
+               max_gap_s: Optional[float] = None) -> ReplayInput:
     """Read RECORDING (module docstring) into model frames."""
     if not path.exists():
         raise S2MError(f"{path}: no such recording")
@@ -90,8 +100,10 @@ def load_input(path: Path, gain: Optional[float] = None, calibration_s: Optional
         session = read_session(path)
         g = session.gain if gain is None else gain
         c = session.calibration_s if calibration_s is None else calibration_s
-        result = ReplayInput(stream_frames(session.samples, g, c), "session", gain=g, header=session.meta,
-                             calibration_s=c)
+        m = session.max_gap_s if max_gap_s is None else max_gap_s
+        result = ReplayInput(stream_frames(session.samples, g, c, m), "session", gain=g, header=session.meta,
+                             calibration_s=c, max_gap_s=m)
+        _note_gaps(result)
         if not session.complete:
             result.notes.append("partial recording: the session did not end cleanly; replaying what was saved")
         return result
@@ -101,9 +113,18 @@ def load_input(path: Path, gain: Optional[float] = None, calibration_s: Optional
     recording = read_opengo(path, trim=False)
     # streamed: the file's rows pass through once, only the 30 Hz frames are kept
     c = DEFAULT_CALIBRATION_S if calibration_s is None else calibration_s
-    result = ReplayInput(stream_frames(recording.samples(), g, c), "opengo", gain=g, events=recording.events,
-                         calibration_s=c)
+    m = MAX_CLOCK_GAP_S if max_gap_s is None else max_gap_s
+    result = ReplayInput(stream_frames(recording.samples(), g, c, m), "opengo", gain=g, events=recording.events,
+                         calibration_s=c, max_gap_s=m)
+    _note_gaps(result)
     if recording.events_omitted:
         result.notes.append(f"{recording.events_omitted} marked events past the first {len(recording.events)} "
                             "were left out of the outputs")
     return result
+
+
+def _note_gaps(result: ReplayInput) -> None:
+    n = result.clock_gaps
+    if n:
+        result.notes.append(f"{n} clock gap{'s' if n > 1 else ''} of over {result.max_gap_s:g} s without samples "
+                            "skipped: the frames go on after each, the first flagged (bit 9)")

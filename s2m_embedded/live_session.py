@@ -50,6 +50,8 @@ class InputThread(threading.Thread):
         self.error: Optional[BaseException] = None
         self.ended_idle = False
         self._last_t: Dict[str, int] = {}
+        self._newest_t: Optional[int] = None
+        self._max_gap_us = int(round(pipeline.assembler.max_clock_gap_s * 1e6))
 
     def run(self) -> None:
         try:
@@ -103,6 +105,9 @@ class InputThread(threading.Thread):
                 c.refused += 1
             return
         self._last_t[sample.side] = t
+        if self._newest_t is not None and t - self._newest_t > self._max_gap_us:
+            c.restart_clock()  # the frames skip the gap (a new segment); the pace must too
+        self._newest_t = t if self._newest_t is None else max(self._newest_t, t)
         c.mark_clock(arrived, t)
         with c.lock:
             c.samples += 1

@@ -45,6 +45,7 @@ from firmware_bridge.errors import BridgeError
 from firmware_bridge.features import FEATURES_PER_SIDE, SIDES, side_offset
 from firmware_bridge.imu_frame import DEFAULT_CALIBRATION_S, DEFAULT_GAIN
 from firmware_bridge.opengo import Recording, read_opengo
+from firmware_bridge.resample import MAX_CLOCK_GAP_S
 from firmware_bridge.samples import Sample
 
 from .atomic import PARTIAL_SUFFIX
@@ -226,6 +227,18 @@ class SessionRecording:
             return float(self.meta.get("Calibration", DEFAULT_CALIBRATION_S))
         except ValueError:
             raise S2MError(f"{self.path}: header 'Calibration: {self.meta['Calibration']}' is not a number") from None
+
+    @property
+    def max_gap_s(self) -> float:
+        """The clock gap that ended a segment in the live session (sessions recorded without one: the default)."""
+        text = self.meta.get("Max gap", repr(MAX_CLOCK_GAP_S))
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and value > 0):
+            raise S2MError(f"{self.path}: header 'Max gap: {text}' is not a positive number of seconds")
+        return value
 
 
 def is_session(meta: Dict[str, str]) -> bool:

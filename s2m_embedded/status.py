@@ -72,6 +72,11 @@ class Counters:
             while len(marks) > 2 and wall_s - marks[0][0] > CLOCK_SPAN_S:
                 marks.popleft()
 
+    def restart_clock(self) -> None:
+        """The source clock jumped (a clock gap): measure the pace afresh from the next mark."""
+        with self.lock:
+            self.clock_marks.clear()
+
     def speed(self) -> float:
         """Source seconds per wall second (1 live; more for an accelerated simulation)."""
         with self.lock:
