@@ -1,0 +1,201 @@
+"""A jump or silence of the clock longer than --max-gap ends a segment: no frame is made for it, the
+first frame after it is flagged, memory and time stay those of the real samples (resampler, replay of
+sessions and OpenGo exports, `s2m run` on a serial stream)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Callable, List, Tuple
+
+import numpy as np
+import pytest
+from conftest import REPO
+from test_resample import assert_same, ramp_stream
+
+from firmware_bridge.frames import stream_frames
+from firmware_bridge.protocol import encode
+from firmware_bridge.resample import FLAG_INPUT_GAP, MAX_CLOCK_GAP_S, Flag, Frame, FrameAssembler, resample_samples
+from firmware_bridge.samples import Sample
+from firmware_bridge.synthetic import make_clip
+from s2m_embedded.random_bundle import random_bundle
+from s2m_embedded.session_file import SessionRecorder
+
+CLI = [sys.executable, "-m", "s2m_embedded.cli"]
+TINY = {"input_dim": 50, "input_T": 20, "output_dim": 66, "hidden_dim": 32, "num_layers": 1,
+        "transformer_n_heads": 2, "transformer_d_ff": 48, "diffusion_T": 8, "prediction_mode": "x0",
+        "p_uncond": 0.2, "model_type": "transformer", "normalizer": "default"}
+CLIP_S = 8.0  # two 4 s segments at 100 Hz: 120 frames each at 30 Hz
+FRAMES = 240
+MAX_RSS_MB = 300
+
+
+def stream(samples: List[Sample], max_clock_gap_s: float = MAX_CLOCK_GAP_S) -> Tuple[List[Frame], FrameAssembler]:
+    assembler = FrameAssembler(max_clock_gap_s=max_clock_gap_s)
+    frames = [f for s in samples for f in assembler.push(s)]
+    return frames + assembler.flush(), assembler
+
+
+def jumped(samples: List[Sample], jump_s: float, at_us: int) -> List[Sample]:
+    """The samples with every time from `at_us` on moved `jump_s` later (sequence numbers go on)."""
+    shift = int(round(jump_s * 1e6))
+    return [replace(s, t_us=s.t_us + shift) if s.t_us >= at_us else s for s in samples]
+
+
+@pytest.mark.parametrize("jump_s", [1000.0, 1e7])
+def test_a_clock_jump_starts_a_segment_in_streaming_and_batch(jump_s: float) -> None:
+    samples = jumped(ramp_stream(100.0, 2.0), jump_s, 1_000_000)  # 0..0.99 s, then 1 s + jump on
+    t0 = time.monotonic()
+    frames, assembler = stream(samples)
+    batch = resample_samples(samples)
+    assert time.monotonic() - t0 < 5
+    assert_same(frames, batch)
+    assert len(frames) == 30 + 31  # 0 .. 0.9667 s, then 1 s + jump .. 2 s + jump: real time only
+    assert [k for k, f in enumerate(frames) if f.gap] == [30] and batch.breaks == (30,)
+    assert frames[30].t_s == pytest.approx(1.0 + jump_s) and frames[29].t_s == pytest.approx(29 / 30)
+    assert (batch.flags == Flag.VALID).all() and batch.gaps == [] and assembler.gaps == []
+    assert assembler.clock_gaps == [(0.99, pytest.approx(1.0 + jump_s))]
+
+
+def test_a_shorter_silence_is_still_bridged_and_the_limit_is_a_setting() -> None:
+    samples = jumped(ramp_stream(100.0, 2.0), 3.0, 1_000_000)  # 3 s without samples: within 5 s
+    frames, _ = stream(samples)
+    assert len(frames) == 151 and not any(f.gap for f in frames)  # 0 .. 5 s, the silence MISSING
+    assert_same(frames, resample_samples(samples))
+    strict = resample_samples(samples, max_clock_gap_s=2.0)
+    assert len(strict.t_s) == 61 and strict.breaks == (30,)
+    frames, assembler = stream(samples, max_clock_gap_s=2.0)
+    assert_same(frames, strict)
+
+
+def test_one_side_silent_across_the_gap_is_held_not_invented() -> None:
+    left = [s for s in ramp_stream(100.0, 2.0) if s.side == "L" or s.t_us < 1_000_000]
+    samples = jumped(left, 1e7, 1_000_000)  # the right insole stopped at the jump
+    frames, assembler = stream(samples)
+    assert_same(frames, resample_samples(samples))
+    assert len(frames) == 61 and frames[30].gap
+    assert all(f.flags[1] == Flag.MISSING for f in frames[31:])
+
+
+def clip_samples(jump_s: float) -> List[Sample]:
+    clip = make_clip(CLIP_S, seed=3, stand_first_s=1.5)
+    return jumped(list(clip.samples()), jump_s, int(CLIP_S / 2 * 1e6))
+
+
+def test_model_frames_flag_the_first_frame_after_the_gap() -> None:
+    table = stream_frames(clip_samples(1e7))
+    assert len(table) == FRAMES and table.dropped == 0
+    assert np.nonzero(table.flags & FLAG_INPUT_GAP)[0].tolist() == [FRAMES // 2]
+    assert np.isfinite(table.features).all()
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return random_bundle(tmp_path_factory.mktemp("clock") / "tiny.s2m.npz", TINY)
+
+
+def session_file(path: Path, samples: List[Sample]) -> Path:
+    recorder = SessionRecorder(path, {"Clock": "device"})
+    for s in samples:
+        assert recorder.add(s)
+    recorder.close()
+    return path
+
+
+def measured(args: List[str], timeout: float = 120,
+             on_line: Callable[[str], None] = lambda line: None) -> Tuple[int, str, float, float]:
+    """(exit status, stderr, wall s, peak RSS MB) of one CLI run (killed after `timeout`)."""
+    t0 = time.monotonic()
+    p = subprocess.Popen(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    killer = threading.Timer(timeout, p.kill)
+    killer.start()
+    lines = []
+    for line in p.stderr:  # until the process ends
+        lines.append(line)
+        on_line(line)
+    err = "".join(lines)
+    _, status, usage = os.wait4(p.pid, 0)
+    killer.cancel()
+    p.returncode = os.waitstatus_to_exitcode(status)
+    p.stderr.close()
+    return p.returncode, err, time.monotonic() - t0, usage.ru_maxrss / 1024
+
+
+def check_poses(out: Path) -> None:
+    with np.load(out) as npz:
+        flags, t = npz["flags"], npz["t"]
+        assert len(t) == FRAMES and np.isfinite(npz["global_joints"]).all()
+    assert np.nonzero(flags & FLAG_INPUT_GAP)[0].tolist() == [FRAMES // 2]
+    assert np.all(np.diff(t[:FRAMES // 2]) < 0.034) and t[FRAMES // 2] - t[FRAMES // 2 - 1] > 1000
+
+
+@pytest.mark.parametrize("kind, jump_s", [("session", 1e7), ("opengo", 1000.0)])
+def test_replay_of_a_recording_with_a_clock_jump(tiny: Path, tmp_path: Path, kind: str, jump_s: float) -> None:
+    path = session_file(tmp_path / "jump.txt", clip_samples(jump_s))
+    if kind == "opengo":  # the same rows without the session header line: read as a plain export
+        lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+        path.write_text("".join(line for line in lines if not line.startswith("# s2m session")), encoding="utf-8")
+    out = tmp_path / "poses.npz"
+    rc, err, wall, rss = measured([*CLI, "replay", str(path), "--model", str(tiny), "-o", str(out), "--threads", "1"])
+    assert rc == 0, err
+    assert "1 clock gap of over 5 s without samples skipped" in err, err
+    assert "Traceback" not in err and rss < MAX_RSS_MB, (rss, err)
+    check_poses(out)
+    print(f"replay {kind} +{jump_s:g} s: {FRAMES} frames, {wall:.1f} s, peak RSS {rss:.0f} MB")
+
+
+def test_max_gap_is_checked(tiny: Path, tmp_path: Path) -> None:
+    path = session_file(tmp_path / "short.txt", clip_samples(0.0))
+    for bad in ("0", "nan", "1e9"):
+        rc, err, _, _ = measured([*CLI, "replay", str(path), "--model", str(tiny), "-o", str(tmp_path / "x.npz"),
+                                  "--max-gap", bad])
+        assert rc == 2 and err.count("\n") == 1 and "--max-gap" in err, err
+
+
+def feed_pty(master: int, samples: List[Sample], stop: threading.Event) -> None:
+    """The device: protocol frames of the samples, as fast as the host reads them."""
+    time.sleep(0.5)  # the host has just opened the port, and pyserial flushes its input right after
+    for s in samples:
+        data = encode(s)
+        while data and not stop.is_set():
+            try:
+                data = data[os.write(master, data):]
+            except BlockingIOError:
+                time.sleep(0.005)
+        if stop.is_set():
+            return
+
+
+def test_live_run_on_a_serial_stream_with_a_clock_jump(tiny: Path, tmp_path: Path) -> None:
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    device = os.ttyname(slave)
+    stop = threading.Event()
+    feeder = threading.Thread(target=feed_pty, args=(master, clip_samples(1e7), stop), daemon=True)
+    out = tmp_path / "live.npz"
+
+    def started(line: str) -> None:
+        if "Ctrl-C to stop" in line:  # the session has its port
+            feeder.start()
+
+    try:
+        rc, err, wall, rss = measured([*CLI, "run", "--model", str(tiny), "--port", device, "-o", str(out),
+                                       "--idle-exit", "2", "--threads", "1"], on_line=started)
+    finally:
+        stop.set()
+        if feeder.is_alive():
+            feeder.join(5)
+        os.close(master)
+        os.close(slave)
+    assert rc == 0, err
+    assert f"{int(CLIP_S * 200)} samples, {FRAMES} frames, {FRAMES} poses" in err, err
+    assert rss < MAX_RSS_MB, (rss, err)
+    check_poses(out)
+    print(f"run +1e7 s: {FRAMES} frames, {wall:.1f} s, peak RSS {rss:.0f} MB")
