@@ -199,3 +199,17 @@ def test_live_run_on_a_serial_stream_with_a_clock_jump(tiny: Path, tmp_path: Pat
     assert rss < MAX_RSS_MB, (rss, err)
     check_poses(out)
     print(f"run +1e7 s: {FRAMES} frames, {wall:.1f} s, peak RSS {rss:.0f} MB")
+
+
+def test_a_recorded_session_keeps_its_max_gap_for_replay(tmp_path: Path) -> None:
+    from s2m_embedded.inputs import load_input
+
+    samples = jumped(list(make_clip(CLIP_S, seed=3, stand_first_s=1.5).samples()), 3.0, int(CLIP_S / 2 * 1e6))
+    recorder = SessionRecorder(tmp_path / "rec.txt", {"Clock": "device", "Max gap": "2.0"})
+    for s in samples:
+        recorder.add(s)
+    recorder.close()
+    kept = load_input(tmp_path / "rec.txt")  # the 3 s silence is over the session's 2 s
+    assert kept.max_gap_s == 2.0 and kept.clock_gaps == 1 and len(kept.frames) == FRAMES
+    bridged = load_input(tmp_path / "rec.txt", max_gap_s=5.0)  # within 5 s: held across, 90 more frames
+    assert bridged.clock_gaps == 0 and len(bridged.frames) == FRAMES + 90
