@@ -214,14 +214,19 @@ def run_session(recon: AdaptiveReconstructor, governor: StepGovernor, frames: qu
                 item = frames.get_nowait()
             except queue.Empty:
                 break
-        if stop.is_set():
-            # Bounded shutdown: at most one more regular window, then the clip-end one.
-            if stop_limit is None:
-                stop_limit = recon.emitted + recon.window
-            while backlog and recon.received + len(backlog) > stop_limit:
-                backlog.pop()
-                counters.unreconstructed += 1
         while backlog:
+            if duration is not None and time.monotonic() - t_start >= duration:
+                stop.set()
+            if stop.is_set():
+                # Bounded shutdown: at most one more regular window, then the clip-end one. Looked
+                # at before every window: a backlog taken in before the stop is cut too.
+                if stop_limit is None:
+                    stop_limit = recon.emitted + recon.window
+                while backlog and recon.received + len(backlog) > stop_limit:
+                    backlog.pop()
+                    counters.unreconstructed += 1
+                if not backlog:
+                    break
             n = min(len(backlog), recon.frames_needed())
             chunk = [backlog.popleft() for _ in range(n)]
             publisher.pending.extend(chunk)
@@ -237,7 +242,8 @@ def run_session(recon: AdaptiveReconstructor, governor: StepGovernor, frames: qu
                 counters.window_s.append(window_s)
                 counters.budget_s = budget
             waiting = len(backlog) + frames.qsize()
-            new_steps = governor.observe(window_s, budget, waiting, hop)
+            # stopping: no new steps (a seam after the last window would have no pose to mark)
+            new_steps = None if stop.is_set() else governor.observe(window_s, budget, waiting, hop)
             if new_steps is not None:
                 old = recon.steps
                 printer(f"BEHIND: windows take {governor.mean_s:.3f} s of a {budget:.3f} s budget, {waiting} "
