@@ -170,7 +170,8 @@ def feed_pty(master: int, samples: List[Sample], stop: threading.Event) -> None:
             return
 
 
-def test_live_run_on_a_serial_stream_with_a_clock_jump(tiny: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("jump_s", [1000.0, 1e7])
+def test_live_run_on_a_serial_stream_with_a_clock_jump(tiny: Path, tmp_path: Path, jump_s: float) -> None:
     import tty
 
     master, slave = os.openpty()
@@ -178,7 +179,7 @@ def test_live_run_on_a_serial_stream_with_a_clock_jump(tiny: Path, tmp_path: Pat
     os.set_blocking(master, False)
     device = os.ttyname(slave)
     stop = threading.Event()
-    feeder = threading.Thread(target=feed_pty, args=(master, clip_samples(1e7), stop), daemon=True)
+    feeder = threading.Thread(target=feed_pty, args=(master, clip_samples(jump_s), stop), daemon=True)
     out = tmp_path / "live.npz"
 
     def started(line: str) -> None:
@@ -198,7 +199,7 @@ def test_live_run_on_a_serial_stream_with_a_clock_jump(tiny: Path, tmp_path: Pat
     assert f"{int(CLIP_S * 200)} samples, {FRAMES} frames, {FRAMES} poses" in err, err
     assert rss < MAX_RSS_MB, (rss, err)
     check_poses(out)
-    print(f"run +1e7 s: {FRAMES} frames, {wall:.1f} s, peak RSS {rss:.0f} MB")
+    print(f"run +{jump_s:g} s: {FRAMES} frames, {wall:.1f} s, peak RSS {rss:.0f} MB")
 
 
 def test_a_recorded_session_keeps_its_max_gap_for_replay(tmp_path: Path) -> None:
