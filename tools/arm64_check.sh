@@ -44,6 +44,9 @@ if [ ! -x "$ROOT/usr/bin/python3" ] || [ ! -e "$ROOT/.s2m-ready" ]; then
     touch "$ROOT/.s2m-ready"
 fi
 cp /etc/resolv.conf "$ROOT/etc/resolv.conf"
+# The host's CA bundle (a proxy's own CA, if the host trusts one) so pip inside reaches PyPI too.
+HOST_CA=${PIP_CERT:-/etc/ssl/certs/ca-certificates.crt}
+[ -f "$HOST_CA" ] && cp "$HOST_CA" "$ROOT/etc/ssl/certs/s2m-host-ca.crt"
 mountpoint -q "$ROOT/proc" || mount -t proc proc "$ROOT/proc"
 mountpoint -q "$ROOT/dev/shm" || { mkdir -p "$ROOT/dev/shm"; mount -t tmpfs shm "$ROOT/dev/shm"; }
 trap 'umount "$ROOT/dev/shm" "$ROOT/proc" 2>/dev/null || true; rm -rf "$WORK"' EXIT
@@ -53,11 +56,12 @@ rm -rf "$ROOT/s2m"; mkdir -p "$ROOT/s2m"
 (cd "$REPO" && git ls-files -co --exclude-standard -z | tar --null -T - -cf -) | tar -xf - -C "$ROOT/s2m"
 
 in_root() { chroot "$ROOT" /usr/bin/env -i HOME=/root PATH=/usr/local/bin:/usr/bin:/bin QEMU_CPU="$CPU" \
-    PYTHONPATH=/s2m S2M_THREADS="${S2M_THREADS:-}" LANG=C.UTF-8 bash -c "cd /s2m && $*"; }
+    PYTHONPATH=/s2m S2M_THREADS="${S2M_THREADS:-}" LANG=C.UTF-8 PIP_CERT=/etc/ssl/certs/s2m-host-ca.crt bash -c "cd /s2m && $*"; }
 
 if [ ! -x "$ROOT/opt/wheel/bin/python" ]; then
     say "venv with NumPy's PyPI wheel"
-    in_root "python3 -m venv /opt/wheel && /opt/wheel/bin/pip install -q numpy pytest pyserial smbus2"
+    in_root "python3 -m venv /opt/wheel && /opt/wheel/bin/pip install -q numpy pytest pyserial smbus2" \
+        || { rm -rf "$ROOT/opt/wheel"; echo "arm64_check: pip in the root could not install NumPy's wheel" >&2; exit 1; }
 fi
 [ -e "$ROOT/usr/lib/python3/dist-packages/smbus2" ] || in_root "python3 -m pip install -q --break-system-packages --no-deps smbus2 >/dev/null 2>&1 || true"
 
