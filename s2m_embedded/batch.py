@@ -175,9 +175,9 @@ def replay_recording(model: Any, model_file: Path, source: Path, outputs: Sequen
     from .sinks import ClipFiles
 
     t0 = time.monotonic()
-    data = load_input(source, options.get("gain"), options.get("calibration"))
+    data = load_input(source, options.get("gain"), options.get("calibration"), options.get("max_gap"))
     args = argparse.Namespace(recording=str(source), model=str(model_file), threads=1, pace=0.0,
-                              **{k: options.get(k) for k in ("steps", "sampler", "w", "seed")},
+                              **{k: options.get(k) for k in ("steps", "sampler", "w", "seed", "hop")},
                               vertical_th=bool(options.get("vertical_th")), contact=options.get("contact", "on"))
     resolve_sampling(args, model, data.header)
     frames = data.frames
@@ -197,7 +197,7 @@ def replay_recording(model: Any, model_file: Path, source: Path, outputs: Sequen
     try:
         motion = reconstruct_windows(model, frames.features, steps=args.steps, sampler=args.sampler, w=args.w,
                                      seed=args.seed, vertical_th=args.vertical_th, on_poses=on_poses,
-                                     contact=args.contact == "on", raw_parts=raw_parts)
+                                     contact=args.contact == "on", raw_parts=raw_parts, hop=args.hop)
     except BaseException:
         files.abort()
         raise
@@ -207,10 +207,11 @@ def replay_recording(model: Any, model_file: Path, source: Path, outputs: Sequen
         "command": "s2m batch", "version": __version__, "source": str(source), "source_kind": data.kind,
         "model": str(model_file), "model_name": model.config.get("name"), "normalizer_id": model.normalizer.id,
         "window": model.window, "diffusion_T": model.diffusion_steps, "steps": int(motion.info["steps"]),
-        "sampler": args.sampler, "w": args.w, "seed": args.seed, "vertical_th": bool(args.vertical_th),
-        "gain": data.gain, "calibration_s": data.calibration_s, "fps": FPS, "frames": F,
-        "dropped_frames": frames.dropped,
+        "sampler": args.sampler, "w": args.w, "seed": args.seed, "hop": args.hop,
+        "vertical_th": bool(args.vertical_th), "gain": data.gain, "calibration_s": data.calibration_s,
+        "fps": FPS, "frames": F, "dropped_frames": frames.dropped,
         "held_frames": frames.held, "events": len(data.events), "contact": args.contact,
+        "max_gap_s": data.max_gap_s, "clock_gaps": data.clock_gaps,
     }  # what `s2m replay` records, so that either file says how it was made
     files.metrics = metrics
     written = files.close()
