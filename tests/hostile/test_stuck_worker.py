@@ -16,7 +16,7 @@ import numpy as np
 from s2m_embedded import load_model
 from s2m_embedded.sequence import reconstruct
 m = load_model(sys.argv[1], threads=2, parallel="processes")
-pool = m.workers
+pool = m.execution.workers
 if pool is None or not pool.children:
     print(json.dumps({"skip": "no worker processes here"})); sys.exit(0)
 pid = pool.children[0].pid
