@@ -78,7 +78,7 @@ def test_run_reconstructs_from_two_diy_insoles(rig: dict, tmp_path: Path) -> Non
     spec = f"i2c:{b['i2c-1-L']},{b['i2c-3-R']}?rate=100"
     run = s2m_run(rig, "--source", spec, "--duration", "3", "--steps", "2", "-o", str(out), "--record", str(record))
     assert run.returncode == 0, run.stderr
-    assert "Traceback" not in run.stderr and "stopped (duration reached)" in run.stderr, run.stderr
+    assert "Traceback" not in run.stderr and "stopped (--duration 3 s reached)" in run.stderr, run.stderr
 
     npz = np.load(out)
     F = len(npz["global_joints"])
@@ -103,7 +103,7 @@ def test_run_reconstructs_from_two_diy_insoles(rig: dict, tmp_path: Path) -> Non
     (lambda b: "spi:/dev/spidev0.0", ("unknown kind 'spi'", "i2c:")),
 ])
 def test_bad_i2c_sources_are_refused_in_one_line(rig: dict, spec_of, words) -> None:
-    run = s2m_run(rig, "--source", spec_of(rig["buses"]), "--duration", "1", timeout=30)
+    run = s2m_run(rig, "--source", spec_of(rig["buses"]), "--duration", "1", "--discard", timeout=30)
     assert run.returncode == 2, run.stderr
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in run.stderr, run.stderr
