@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import replace
@@ -106,9 +107,29 @@ def session_file(path: Path, samples: List[Sample]) -> Path:
     return path
 
 
+# Runs the CLI and writes its peak RSS since exec (VmHWM) to a file at exit. The kernel's
+# ru_maxrss of a child also counts the pages it shared with its parent before exec (the whole
+# pytest process, hundreds of MB in a full run), so it cannot bound the CLI's own memory.
+PEAK_WRAPPER = """
+import atexit, runpy, sys
+def _peak(path=sys.argv.pop(1)):
+    with open('/proc/self/status') as f:
+        kb = next(line.split()[1] for line in f if line.startswith('VmHWM:'))
+    with open(path, 'w') as out:
+        out.write(kb)
+atexit.register(_peak)
+sys.argv[0] = 's2m'
+runpy.run_module('s2m_embedded.cli', run_name='__main__')
+"""
+
+
 def measured(args: List[str], timeout: float = 120,
              on_line: Callable[[str], None] = lambda line: None) -> Tuple[int, str, float, float]:
     """(exit status, stderr, wall s, peak RSS MB) of one CLI run (killed after `timeout`)."""
+    assert args[:3] == [sys.executable, "-m", "s2m_embedded.cli"], args
+    fd, peak_file = tempfile.mkstemp(suffix=".hwm")
+    os.close(fd)
+    args = [sys.executable, "-c", PEAK_WRAPPER, peak_file, *args[3:]]
     t0 = time.monotonic()
     p = subprocess.Popen(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     killer = threading.Timer(timeout, p.kill)
@@ -118,11 +139,13 @@ def measured(args: List[str], timeout: float = 120,
         lines.append(line)
         on_line(line)
     err = "".join(lines)
-    _, status, usage = os.wait4(p.pid, 0)
+    _, status, _ = os.wait4(p.pid, 0)
     killer.cancel()
     p.returncode = os.waitstatus_to_exitcode(status)
     p.stderr.close()
-    return p.returncode, err, time.monotonic() - t0, usage.ru_maxrss / 1024
+    text = Path(peak_file).read_text()
+    os.unlink(peak_file)
+    return p.returncode, err, time.monotonic() - t0, (int(text) / 1024 if text else float("inf"))
 
 
 def check_poses(out: Path) -> None:

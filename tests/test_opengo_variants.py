@@ -194,11 +194,14 @@ def test_a_large_export_is_read_with_flat_memory(recordings_dir: Path, tmp_path:
     big = tmp_path / "big.txt"
     rows, _ = tile_export(recordings_dir / NORMAL, big, 100 << 20)
     probe = textwrap.dedent("""
-        import resource, sys
+        import sys
         from firmware_bridge import read_opengo
         rec = read_opengo(sys.argv[1])
         n = sum(len(b.t_s) for b in rec.blocks())
-        print(n, len(rec.events), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+        # VmHWM: this process's peak since exec (ru_maxrss also counts the parent's pages before it)
+        with open("/proc/self/status") as f:
+            kib = next(line.split()[1] for line in f if line.startswith("VmHWM:"))
+        print(n, len(rec.events), kib)
     """)
 
     def peak(path: Path) -> tuple:
