@@ -10,12 +10,20 @@ reconstructed one at a time by the streaming `Reconstructor` (replay.py: the sam
 (contact.py) plants the feet on each window's poses unless `--contact off`. The summary (frames,
 duration, steps, speed, skate in stance and contact agreement with and without the stage) ends on
 stderr.
+
+Stopping. SIGINT or SIGTERM while reconstructing ends the replay at once: nothing is written (the
+output files are written whole at the end, so none is left that looks complete; a --ring is
+aborted), the model's worker processes are ended (a stopped or stuck one is killed after at most
+2 s, parallel/processes.py), and the exit status is 128 + the signal's number (130, 143). A signal
+while the files are being written lets them finish (each is written whole, atomic.py) and then
+exits the same way.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import signal
 import sys
 import time
 from pathlib import Path
@@ -115,7 +123,45 @@ def _config(args: argparse.Namespace, model: Model, model_file: Path, data: Repl
     }
 
 
+class Stopped(KeyboardInterrupt):
+    """SIGINT or SIGTERM: unwinds the replay like Ctrl-C (every `except BaseException` cleans up)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class _Signals:
+    """SIGINT / SIGTERM raise `Stopped` in the main thread, or, while `deferred`, are kept for later."""
+
+    def __init__(self) -> None:
+        self.deferred = False
+        self.pending: List[int] = []
+        self._previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _on_signal(self, signum: int, frame: object) -> None:
+        if self.deferred:
+            self.pending.append(signum)
+            return
+        raise Stopped(signum)
+
+    def restore(self) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+
+
 def run(args: argparse.Namespace) -> int:
+    signals = _Signals()
+    try:
+        return _run(args, signals)
+    except Stopped as e:
+        print(f"s2m replay: stopped by {signal.Signals(e.signum).name}: no output written", file=sys.stderr)
+        return 128 + e.signum
+    finally:
+        signals.restore()
+
+
+def _run(args: argparse.Namespace, signals: _Signals) -> int:
     err = sys.stderr
     outputs = check_output_args(args)
     check_threads_arg(args)
@@ -194,7 +240,14 @@ def run(args: argparse.Namespace) -> int:
     metrics = compute_metrics(motion.global_joints, data.truth, FPS) if data.truth is not None else None
     files.config = _config(args, model, model_file, data, steps)
     files.metrics = metrics
+    signals.deferred = True  # each file is written whole or not at all: let them finish
     written = files.close()
+    if signals.pending:
+        name = signal.Signals(signals.pending[0]).name
+        done = ", ".join(str(p) for p in written) or "none"
+        print(f"s2m replay: stopped by {name} while writing the outputs (written: {done})", file=err)
+        return 128 + signals.pending[0]
+    signals.deferred = False
     duration = F / FPS
     print(f"s2m replay: {path.name}: {F} frames ({duration:.2f} s at 30 Hz), {motion.info['windows']} windows "
           f"x {steps} steps ({args.sampler}, w {args.w:g}), hop {args.hop}, in {wall:.2f} s = "

@@ -96,3 +96,44 @@ def test_run_ends_within_5_s_of_sigterm_with_a_stopped_worker(tmp_path) -> None:
         sim.kill()
         if run is not None and run.poll() is None:
             run.kill()
+
+
+def test_replay_ends_on_sigterm_with_a_stopped_worker_and_leaves_no_output(tmp_path) -> None:
+    import signal
+    import time
+
+    from test_output_faults import synthetic_recording
+
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("one core: the model runs no worker processes")
+    recording = synthetic_recording(tmp_path / "walk.txt", seconds=60.0)  # minutes of windows at 10 steps
+    outs = [tmp_path / f"poses.{ext}" for ext in ("npz", "jsonl", "bvh")]
+    replay = subprocess.Popen([sys.executable, "-m", "s2m_embedded.cli", "replay", str(recording), "--steps", "10",
+                               *[a for p in outs for a in ("-o", str(p))]], stderr=subprocess.PIPE, text=True,
+                              cwd=crafted.REPO)
+    try:
+        deadline = time.monotonic() + 60
+        while not _children(replay.pid):
+            assert time.monotonic() < deadline and replay.poll() is None, "no worker process appeared"
+            time.sleep(0.1)
+        time.sleep(2.0)  # windows are running
+        workers = _children(replay.pid)
+        for pid in workers:
+            os.kill(pid, signal.SIGSTOP)
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        replay.send_signal(signal.SIGTERM)
+        rc = replay.wait(timeout=30)
+        took = time.monotonic() - t0
+        err = replay.stderr.read()
+    finally:
+        if replay.poll() is None:
+            replay.kill()
+            replay.wait()
+    print(f"replay, SIGTERM with a stopped worker: exit {rc} in {took:.2f} s")
+    assert took < 5.0, (took, err)
+    assert rc == 128 + signal.SIGTERM, err
+    assert "Traceback" not in err and err.splitlines()[-1] == "s2m replay: stopped by SIGTERM: no output written", err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["walk.txt"]  # no output, no .partial file
+    for pid in workers:  # reaped: not left behind stopped
+        assert not os.path.exists(f"/proc/{pid}"), pid
