@@ -297,10 +297,12 @@ class SampleFeed:
         return self.nonempty
 
 
-def load_samples(recording: Optional[str], synthetic_s: Optional[float], seed: int, trim: bool = True) -> SampleFeed:
-    """The samples to replay, in time order: a recording file, or a synthetic walk. `trim`: a
-    recording's rows before the first and after the last with both insoles are left out (the
-    serial device's behaviour); the network stream sends every row, as `s2m replay` reads it."""
+def load_samples(recording: Optional[str], synthetic_s: Optional[float], seed: int, trim: bool = False) -> SampleFeed:
+    """The samples to replay, in time order: a recording file, or a synthetic walk. Every row of a
+    recording is sent, as `s2m replay` reads it: an export whose rows start with one insole only
+    (the other switched on later) makes a device whose other side starts later, so a live run
+    sees the samples the offline replay of that export uses. `trim`: leave out the rows before
+    the first and after the last with both insoles instead."""
     if synthetic_s is not None:
         from . import synthetic
 
@@ -505,7 +507,7 @@ def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.speed) and args.speed >= 0):
         raise BridgeError(f"--speed must be >= 0 (0 = as fast as possible), got {args.speed}")
     faults = parse_faults(args.faults)
-    samples = load_samples(args.recording, args.synthetic, args.seed, trim=not args.udp)
+    samples = load_samples(args.recording, args.synthetic, args.seed)
     if not samples:
         raise BridgeError(f"simulate: {args.recording or 'synthetic walk'} holds no samples to replay")
     if args.udp:

@@ -84,7 +84,7 @@ def test_a_column_map_file_overrides_the_order_and_unit(recordings_dir: Path, tm
     # the default map cannot read these records: every one has the wrong count
     with NetSource("udp://127.0.0.1:0") as src:
         send_network(feed, f"127.0.0.1:{src.address[1]}", 0, False, columns, unit_us=1e6)
-        assert drain(src) == [] and src.stats().wrong_count == 1695
+        assert drain(src) == [] and src.stats().wrong_count == 1750  # every row of the export
 
 
 def test_bad_column_maps_and_urls_are_one_line_errors(tmp_path: Path) -> None:

@@ -193,13 +193,10 @@ def test_session_recording_reads_back_bit_for_bit(recordings: Path, tmp_path: Pa
     # other OpenGo readers read it too, the simulator among them
     from firmware_bridge.simulator import load_samples
 
-    replayed = load_samples(str(path), None, 0)
-    # (the simulator starts where both insoles are present, as it does for any OpenGo export)
-    both = sorted({s.t_us for s in samples if s.side == "L"} & {s.t_us for s in samples if s.side == "R"})
-    kept = [s for s in samples if both[0] <= s.t_us <= both[-1]]
-    assert len(kept) > 0.9 * len(samples)
-    assert [(s.side, s.t_us) for s in replayed] == [(s.side, s.t_us) for s in kept]
-    assert all(np.array_equal(a.features(), b.features()) for a, b in zip(replayed, kept))
+    replayed = list(load_samples(str(path), None, 0))
+    # every sample, the left insole's late start included, in time order as the export holds them
+    assert [(s.side, s.t_us) for s in replayed] == [(s.side, s.t_us) for s in samples]
+    assert all(np.array_equal(a.features(), b.features()) for a, b in zip(replayed, samples))
 
 
 def _silent_right(samples: List[Sample]) -> List[Sample]:

@@ -12,13 +12,16 @@ from typing import List
 
 import numpy as np
 import pytest
+from opengo_files import split_export, write_export
 
 from firmware_bridge import BridgeError
+from firmware_bridge.frames import FramePipeline, frame_table
 from firmware_bridge.opengo import read_opengo
 from firmware_bridge.protocol import encode
 from firmware_bridge.resample import Flag
 from firmware_bridge.serial_source import SerialSource
 from firmware_bridge.simulator import FaultInjector, Faults, Unplug, parse_faults
+from s2m_embedded.inputs import load_input
 
 S2M = [sys.executable, "-m", "s2m_embedded.cli"]  # the `s2m` command, whatever PATH holds
 
@@ -62,17 +65,51 @@ def test_replay_at_speed_20_gives_the_recordings_frames(recordings_dir: Path) ->
     close_when_finished(src, proc)
     features, flags = frame_arrays(list(src.frames()))
     elapsed = time.monotonic() - t0
-    expected, expected_flags = read_opengo(path).frames(return_flags=True)
-    assert features.shape == expected.shape == (509, 50)
+    expected, expected_flags = read_opengo(path, trim=False).frames(return_flags=True)
+    assert features.shape == expected.shape == (526, 50)  # 0.0 to 17.5 s at 30 Hz
     assert np.array_equal(features, expected, equal_nan=True)
     assert np.array_equal(flags, expected_flags)
     stats = src.stats()
-    recording = read_opengo(path)
+    recording = read_opengo(path, trim=False)  # every row, the one-sided ones too, as replay reads it
     assert stats.samples == int(recording.valid.sum())
     assert stats.crc_errors == 0 and stats.rejected == 0 and stats.reconnects == 0
     assert 16.9 / 20 < elapsed < 10  # paced: 17.5 s of recording at 20x
     assert proc.wait() == 0
-    assert "sent 3369 frames, lost 0" in proc.stderr.read()
+    assert "sent 3424 frames, lost 0" in proc.stderr.read()
+
+
+def test_an_export_whose_insole_starts_late_is_sent_whole_and_gives_replays_frames(recordings_dir: Path,
+                                                                                    tmp_path: Path) -> None:
+    meta, names, rows = split_export(recordings_dir / WALK)
+    cut = [list(r) for r in rows]
+    for r in cut:
+        t = float(r[0])
+        if t < 1.2:
+            r[26:51] = [""] * 25  # right switched on 1.2 s late
+        if t > 16.8:
+            r[1:26] = [""] * 25  # left switched off 0.7 s early
+    path = write_export(tmp_path / "late_right.txt", meta, names, cut)
+    expected = list(read_opengo(path, trim=False).samples())
+    proc = start(str(path), "--speed", "20", cli=True)
+    src = SerialSource(proc.stdout.readline().strip())
+    close_when_finished(src, proc)
+    got = list(src)
+    assert proc.wait() == 0
+    assert f"sent {len(expected)} frames, lost 0" in proc.stderr.read()
+    assert got == expected  # the one-sided rows too: the right side simply starts later
+    first_right = next(s.t_us for s in got if s.side == "R")
+    leading = [s for s in got if s.t_us < first_right]
+    assert first_right >= 1_200_000 and {s.side for s in leading} == {"L"}
+    assert len(leading) > 60  # the left insole's from 0.5 s (its own late start) to 1.2 s, at 100 Hz less empty cells
+    # what `s2m run` makes of the stream (its frame pipeline) is what `s2m replay` makes of the file
+    pipeline = FramePipeline()
+    live = frame_table([f for s in got for f in pipeline.push(s)] + pipeline.flush(), pipeline.filler)
+    offline = load_input(path).frames
+    assert len(live) == len(offline) > 500
+    np.testing.assert_array_equal(live.t_s, offline.t_s)
+    np.testing.assert_array_equal(live.features, offline.features)
+    np.testing.assert_array_equal(live.flags, offline.flags)
+    assert live.held == offline.held > 0 and live.dropped == offline.dropped == 0
 
 
 def test_one_port_per_side(recordings_dir: Path) -> None:
@@ -83,7 +120,7 @@ def test_one_port_per_side(recordings_dir: Path) -> None:
     src = SerialSource(left, url_right=right)
     close_when_finished(src, proc)
     features, _ = frame_arrays(list(src.frames()))
-    assert np.array_equal(features, read_opengo(path).frames(), equal_nan=True)
+    assert np.array_equal(features, read_opengo(path, trim=False).frames(), equal_nan=True)
     assert src.stats().wrong_port == 0
 
 
@@ -100,7 +137,7 @@ def test_unplug_and_replug_through_the_link(recordings_dir: Path, tmp_path: Path
     assert second.startswith("/dev/pts/")  # printed on replug (the number may be reused)
     assert not link.exists()  # removed at exit
     features, flags = frame_arrays(frames)
-    expected, expected_flags = read_opengo(path).frames(return_flags=True)
+    expected, expected_flags = read_opengo(path, trim=False).frames(return_flags=True)
     assert len(frames) == len(expected)
     stats, gaps = src.stats(), src.gaps
     assert stats.reconnects == 1
@@ -108,12 +145,12 @@ def test_unplug_and_replug_through_the_link(recordings_dir: Path, tmp_path: Path
     assert set(lost) == {"L", "R"}
     assert all(200 <= g.missing <= 600 for g in lost.values())  # 2 s unplugged + the time to reopen
     t = np.array([f.t_s for f in frames])
-    gap = (t > 6.75) & (t < 8.25)  # the recording starts at 0.5 s; T counts from its first sample
+    gap = (t > 6.25) & (t < 7.75)  # T counts from the first sample, at 0.0 s (the left insole's only)
     assert np.all(flags[gap] == Flag.MISSING)
     missing = np.all(flags == Flag.MISSING, axis=1).sum()
     assert 2.0 * 30 * 0.8 <= missing <= 6 * 30
     # Every frame built from consecutive device samples is the recording's frame, before and after.
-    assert np.array_equal(flags[t < 6.0], expected_flags[t < 6.0])
+    assert np.array_equal(flags[t < 5.5], expected_flags[t < 5.5])
     valid = np.all(flags == Flag.VALID, axis=1)
     assert valid[t > 10].sum() > 0.9 * np.all(expected_flags == Flag.VALID, axis=1)[t > 10].sum()
     assert np.array_equal(features[valid], expected[valid])
@@ -127,7 +164,7 @@ def test_faults_are_caught_and_nothing_corrupt_gets_through(recordings_dir: Path
     close_when_finished(src, proc)
     got = list(src)
     stats = src.stats()
-    sent = {(s.side, s.seq): s for s in read_opengo(path).samples()}
+    sent = {(s.side, s.seq): s for s in read_opengo(path, trim=False).samples()}
     assert all(g == sent[(g.side, g.seq)] for g in got)  # every delivered sample is a sent one, exactly
     assert len({(g.side, g.seq) for g in got}) == len(got)  # duplicates removed
     assert 0.85 * len(sent) < len(got) < 0.99 * len(sent)
