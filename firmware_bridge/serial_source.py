@@ -10,7 +10,11 @@ Rules the stream follows:
   one is accepted and the skipped numbers are counted as drops (and a `SerialGap` is recorded);
   a duplicate or a sample from the past half of the circle (late, reordered) is discarded and
   counted as stale. After a reconnect or a device reset the next sample is accepted whatever
-  its number, and a `SerialGap` says why.
+  its number, and a `SerialGap` says why. The numbers cannot count past half their circle: when
+  the device clock says more time passed since the side's last sample than a quarter of the
+  circle's samples take (`SEQ_TRUSTED_TICKS` of the side's sample period: 164 s at 100 Hz; 5 s
+  while the period is not yet known), the sample is accepted whatever its number (a clock jump or
+  a long silence, reason "jump", nothing counted as lost: how many were lost is unknown).
 - Time: `clock="device"` keeps the device timestamps (one device serving both insoles, or
   synchronised devices); `clock="host"` anchors each port's device clock to the host's monotonic
   clock at the first sample after every (re)connect (two independent devices, one per side;
@@ -32,13 +36,18 @@ from typing import Any, Callable, Deque, Dict, Iterator, List, Optional, Sequenc
 from .errors import BridgeError
 from .features import SIDES
 from .protocol import Decoder, DecoderStats
-from .resample import Frame, FrameAssembler
+from .resample import MAX_CLOCK_GAP_S, Frame, FrameAssembler
 from .samples import Sample
 from .sources import SourceStats
 
 SEQ_MODULO = 1 << 16
 SEQ_HALF = SEQ_MODULO // 2
 RESET_BACKSTEP_US = 1_000_000  # a clock going back more than this is a rebooted device
+# A time step between two samples of one side longer than this many sample periods is one that
+# the 16-bit numbers cannot measure (they wrap after 65536; a sample 32768 ahead looks stale):
+# half the numbers' own reach, a margin for a period that drifts.
+SEQ_TRUSTED_TICKS = SEQ_HALF // 2
+UNKNOWN_PERIOD_TRUST_US = int(MAX_CLOCK_GAP_S * 1e6)  # before a side's period is known
 DEFAULT_BAUDRATE = 460_800  # 2 insoles x 100 Hz x 119 bytes x 10 bits = 238 kbit/s
 READ_TIMEOUT_S = 0.05  # how long a read waits for a first byte: the stop/close latency
 SOCKET_READ_CHUNK = 4096
@@ -81,7 +90,8 @@ class SerialGap:
     """A break in one side's sample stream."""
 
     side: str
-    # "drop" (sequence numbers skipped), "reconnect" (port lost and back), "reset" (device rebooted)
+    # "drop" (sequence numbers skipped), "reconnect" (port lost and back), "reset" (device rebooted),
+    # "jump" (the device clock moved further than the sequence numbers can count)
     reason: str
     missing: int  # samples lost according to the sequence numbers (0 when they cannot tell)
     t_us: int  # time of the first sample after the gap, on the source's timeline
@@ -295,6 +305,8 @@ class SerialSource:
         self._gaps: List[SerialGap] = []
         self._tracker = SequenceTracker()
         self._last_t: Dict[str, int] = {}
+        self._last_device_t: Dict[str, Tuple[int, int]] = {}  # side -> (device µs, seq) of its last sample
+        self._period_us: Dict[str, int] = {}  # side -> its last time step between consecutive numbers
         self._pending_reason: Dict[str, str] = {}  # side -> why its next sample follows a gap
         self._finished_decoders = DecoderStats()  # counts of decoders already replaced
         if url_right is None:
@@ -422,9 +434,13 @@ class SerialSource:
                 self._tracker.forget(s)
                 self._pending_reason[s] = "reset"
         reason = self._pending_reason.get(side)
+        beyond = self._beyond_sequence(side, sample.t_us)
+        if reason is None and beyond:
+            reason = "jump"  # the numbers may have wrapped: the clock says this sample is new
         if reason is not None:
             previous = self._tracker.forget(side)
-            missing = 0 if previous is None or reason == "reset" else (sample.seq - previous - 1) % SEQ_MODULO
+            missing = 0 if previous is None or reason in ("reset", "jump") or beyond \
+                else (sample.seq - previous - 1) % SEQ_MODULO
             missing = missing if missing < SEQ_HALF else 0
             self._tracker.check(side, sample.seq)
         else:
@@ -433,6 +449,7 @@ class SerialSource:
                 stats.stale += 1
                 return
             missing = checked
+        self._note_device_time(side, sample.t_us, sample.seq, consecutive=reason is None and missing == 0)
         sample.t_us = port.clock.map(sample.t_us)
         self._last_t[side] = sample.t_us
         if reason is not None or missing:
@@ -446,6 +463,22 @@ class SerialSource:
             self._held[side].append((sample, time.monotonic()))
         else:
             self._enqueue(sample)
+
+    def _beyond_sequence(self, side: str, t_us: int) -> bool:
+        """True when the device clock moved further since the side's last sample than its sequence
+        numbers can count (they wrap): whatever the number says, the sample is not stale."""
+        last = self._last_device_t.get(side)
+        if last is None:
+            return False
+        period = self._period_us.get(side)
+        trusted = SEQ_TRUSTED_TICKS * period if period is not None else UNKNOWN_PERIOD_TRUST_US
+        return t_us - last[0] > trusted
+
+    def _note_device_time(self, side: str, t_us: int, seq: int, consecutive: bool) -> None:
+        last = self._last_device_t.get(side)
+        if consecutive and last is not None and (seq - last[1]) % SEQ_MODULO == 1 and t_us > last[0]:
+            self._period_us[side] = t_us - last[0]
+        self._last_device_t[side] = (t_us, seq)
 
     def _enqueue(self, sample: Sample) -> None:
         if len(self._queue) >= self._max_queue:

@@ -237,3 +237,31 @@ def test_a_recorded_session_keeps_its_max_gap_for_replay(tmp_path: Path) -> None
     assert kept.max_gap_s == 2.0 and kept.clock_gaps == 1 and len(kept.frames) == FRAMES
     bridged = load_input(tmp_path / "rec.txt", max_gap_s=5.0)  # within 5 s: held across, 90 more frames
     assert bridged.clock_gaps == 0 and len(bridged.frames) == FRAMES + 90
+
+
+@pytest.mark.parametrize("jump_s", [100.0, 400.0, 1000.0, 1e5])
+def test_simulate_keeps_every_sample_after_a_clock_jump(tmp_path: Path, jump_s: float) -> None:
+    """A recording's sequence numbers count its ticks, so a jump of over 327 s at 100 Hz wraps
+    them past the half circle: the host must take the clock's word that the samples are new."""
+    from test_simulator import close_when_finished
+
+    from firmware_bridge.opengo import read_opengo
+    from firmware_bridge.serial_source import SerialSource
+
+    path = session_file(tmp_path / "jump.txt", clip_samples(jump_s))
+    expected = [(s.side, s.t_us) for s in read_opengo(path).samples()]
+    proc = subprocess.Popen([*CLI, "simulate", str(path), "--speed", "0"], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    src = SerialSource(proc.stdout.readline().strip())
+    close_when_finished(src, proc)
+    got = [(s.side, s.t_us) for s in src]
+    assert proc.wait(timeout=30) == 0
+    assert f"sent {len(expected)} frames, lost 0" in proc.stderr.read()
+    stats = src.stats()
+    assert len(expected) == int(CLIP_S * 200) and got == expected and stats.stale == 0
+    gaps = sorted((g.side, g.reason, g.missing) for g in src.gaps)
+    ticks = int(round(jump_s * 100))
+    if jump_s < 164:  # within what the numbers can count: the ticks skipped are counted as lost
+        assert gaps == [("L", "drop", ticks), ("R", "drop", ticks)]
+    else:
+        assert gaps == [("L", "jump", 0), ("R", "jump", 0)]
