@@ -74,3 +74,57 @@ def test_bench_refuses_zero_rounds(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "--rounds 0: give at least 1" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def _onnx_step(tmp_path):
+    """The small model's authors' step exported to ONNX, or skip (torch, onnx, onnxruntime)."""
+    require_torch()
+    from conftest import _missing
+    for name in ("onnx", "onnxruntime"):
+        try:
+            __import__(name)
+        except ImportError:
+            _missing(f"{name} is not installed: pip install -e .[onnx] (S2M_REQUIRE_TORCH=1 makes this a failure)")
+    from weights_tools import export_onnx
+    model = random_bundle(tmp_path / "small.s2m.npz", SMALL)
+    return export_onnx.export(export_onnx.load_reference(model), tmp_path / "small.onnx")
+
+
+def test_bench_runs_onnx_runtime_in_alternating_rounds(tmp_path):
+    graph = _onnx_step(tmp_path)
+    text, res = _bench(tmp_path, "--no-torch", "--onnx", str(graph), "--rounds", "2")
+    onnx, summary = res["onnx"], res["summary"]
+    assert onnx["threads"] == res["threads"] and "torch" not in res
+    for steps in ("10", "2"):
+        ours, theirs = summary["numpy"]["live"][steps], onnx["live"][steps]
+        assert ours["n"] == theirs["n"] == 2 * max(3, 600 // int(steps))  # every window of both rounds
+        assert ours["best"] <= ours["median"] <= ours["p90"] and theirs["best"] <= theirs["median"] <= theirs["p90"]
+        r = onnx["ratios"]["live"][steps]
+        assert abs(r["median"] - ours["median"] / theirs["median"]) < 1e-9
+        assert abs(r["p90"] - ours["p90"] / theirs["p90"]) < 1e-9
+    assert set(onnx["one_core"]) == {"10"} and set(summary["numpy"]["one_core"]) == {"10"}
+    per_round = onnx["ratios"]["offline_per_round"]["2"]
+    for rd, ratio in zip(res["rounds"], per_round):
+        assert ratio == rd["onnx_offline"]["2"] / rd["offline"]["2"]["seconds"]
+    assert len(per_round) == 2
+    # alternating: numpy's live window first in round 1, ONNX Runtime's in round 2
+    first, second = text.split("round 2 of 2")
+    assert first.index("  live      10 steps") < first.index("ONNX Runtime live   10 steps")
+    assert second.index("ONNX Runtime live   10 steps") < second.index("  live      10 steps")
+    assert first.index("numpy, one core") < first.index("ONNX Runtime, one thread")
+    assert second.index("ONNX Runtime, one thread") < second.index("numpy, one core")
+    assert "median and 90th percentile" in text and "(targets 0.65x, 0.75x)" in text
+
+
+def test_bench_refuses_a_file_that_is_no_onnx_step(tmp_path):
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        from conftest import _missing
+        _missing("onnxruntime is not installed: pip install -e .[onnx] (S2M_REQUIRE_TORCH=1 makes this a failure)")
+    bad = tmp_path / "step.onnx"
+    bad.write_bytes(b"\x08\x07garbage")
+    model = random_bundle(tmp_path / "small.s2m.npz", SMALL)
+    proc = subprocess.run([sys.executable, "-m", "s2m_embedded.cli", "bench", "--model", str(model), "--no-torch",
+                           "--onnx", str(bad), "--steps", "2"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--onnx" in proc.stderr and "Traceback" not in proc.stderr
