@@ -3,7 +3,9 @@
 Each line is {"seq": int, "t": seconds, "flags": int, "root": [x, y, z], "joints": [[x, y, z] x 22]}
 (metres). By default it shows the poses written from now on and exits 0 when the writer closes
 the ring. Poses the writer overwrote before tail read them are reported on stderr; their seqs
-are missing from stdout.
+are missing from stdout. A writer that is gone without closing the ring (its process ended, or
+neither a pose nor its heartbeat came for ring.WRITER_SILENT_S = 5 s: RING_FORMAT.md, "Writer
+liveness") ends tail with exit status 2 and one line, whatever the header's `writer_pid` says.
 """
 
 from __future__ import annotations
@@ -18,10 +20,10 @@ from typing import List, TextIO
 import numpy as np
 
 from .errors import S2MError
-from .ring import PoseBatch, PoseReader
+from .ring import PoseBatch, PoseReader, WriterGone
 
-# A writer that has not written for this long is checked for being alive (a crashed writer
-# never sets the closed flag, and tail would otherwise wait forever).
+# A writer that has not written for this long is checked for being alive, every this often (a
+# crashed writer never sets the closed flag, and tail would otherwise wait forever).
 _STALL_CHECK_S = 1.0
 
 
@@ -125,9 +127,6 @@ def _tail(reader: PoseReader, args: argparse.Namespace, out: TextIO) -> int:
                 return 0
             if time.monotonic() - last_progress > _STALL_CHECK_S:
                 if not reader.closed and not reader.writer_alive():
-                    raise S2MError(
-                        f"ring {reader.name!r}: its writer (pid {reader.writer_pid}) is gone without closing "
-                        f"the ring: restart the writer"
-                    )
+                    raise WriterGone(reader)
                 last_progress = time.monotonic()
             time.sleep(args.poll)

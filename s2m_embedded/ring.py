@@ -22,6 +22,7 @@ import mmap
 import os
 import stat
 import sys
+import threading
 import time
 import zlib
 from multiprocessing import resource_tracker, shared_memory
@@ -54,7 +55,7 @@ HEADER_DTYPE = np.dtype(
             "write_count",
             "fps",
             "writer_pid",
-            "reserved",
+            "heartbeat",
             "created_ns",
         ],
         "formats": ["S8", "<u4", "<u4", "<u4", "<u4", "<u4", "<u4", "<u8", "<f8", "<u4", "<u4", "<u8"],
@@ -71,6 +72,12 @@ RECORD_DTYPE = np.dtype(
     }
 )
 _WRITE_COUNT_OFFSET = 32
+# The writer's sign of life (RING_FORMAT.md, "Writer liveness"): it adds 1 to the header's
+# `heartbeat` this often while the ring is open, records or not; a reader takes a writer whose
+# `write_count` and `heartbeat` have both stood still for WRITER_SILENT_S as gone, whatever
+# `writer_pid` says (a pid can be reused by another process, or be written wrong).
+HEARTBEAT_S = 0.25
+WRITER_SILENT_S = 5.0
 _CLOSED_OFFSET = 28
 _SEQ_END_OFFSET = 304
 _CHUNK = 4096  # records a reader copies out per step: bounds its private memory
@@ -128,6 +135,17 @@ class RingTruncated(S2MError):
 
 
 _DEV_SHM = "/dev/shm"  # where Linux keeps POSIX shared memory (shm_open is an open() there)
+
+
+class WriterGone(S2MError):
+    """The ring is still open but its writer is gone (or stopped, or hung): no more records will come."""
+
+    def __init__(self, reader: PoseReader) -> None:
+        pid = reader.writer_pid
+        why = (f"its writer (pid {pid}) is gone without closing the ring" if not _pid_alive(pid) else
+               f"its writer shows no sign of life (no record, no heartbeat) for {WRITER_SILENT_S:g} s: it is "
+               f"stopped, hung or gone (pid {pid} is not it, or is stuck)")
+        super().__init__(f"ring {reader.name!r}: {why}; restart the writer")
 
 
 class _Segment:
@@ -274,6 +292,26 @@ class PoseWriter:
         self._one_bytes = memoryview(self._one_raw).cast("B")
         self.repairs = 0  # times the segment was found cut short and restored
         self._initialize()
+        self._beating = threading.Event()
+        self._beat_lock = threading.Lock()  # the mapping is not closed under a beat
+        self._beater = threading.Thread(target=self._heartbeat, name=f"ring-{self.name}-heartbeat", daemon=True)
+        self._beater.start()
+
+    def _heartbeat(self) -> None:
+        """Add 1 to the header's heartbeat every HEARTBEAT_S until close (the writer's sign of life
+        between records); skipped while the segment is cut short (the next write restores it)."""
+        while not self._beating.wait(HEARTBEAT_S):
+            with self._beat_lock:
+                if self._v is None or self._shm is None:
+                    return
+                fd = getattr(self._shm, "_fd", -1)
+                try:
+                    if fd >= 0 and os.fstat(fd).st_size < HEADER_SIZE + self.capacity * RECORD_SIZE:
+                        continue  # a store into a page past the file's end would be SIGBUS
+                except OSError:
+                    return
+                h = self._v.header
+                h["heartbeat"] = (int(h["heartbeat"]) + 1) & 0xFFFF_FFFF
 
     def _initialize(self) -> None:
         v = self._views()
@@ -416,9 +454,13 @@ class PoseWriter:
         """Mark the ring closed (readers see end of stream); unlink the name unless told not to."""
         if self._shm is None:
             return
-        if self._v is not None:
-            self._v.closed[0] = 1
-        self._v = None  # NumPy views must go before the mapping can close
+        self._beating.set()
+        with self._beat_lock:
+            if self._v is not None:
+                self._v.closed[0] = 1
+            self._v = None  # NumPy views must go before the mapping can close
+        if self._beater is not threading.current_thread():
+            self._beater.join(timeout=2 * HEARTBEAT_S)
         shm, self._shm = self._shm, None
         shm.close()
         _OWNED.discard(self.name)
@@ -515,6 +557,9 @@ class PoseReader:
         self.fps = float(header["fps"])
         self.writer_pid = int(header["writer_pid"])
         self.created_ns = int(header["created_ns"])
+        # the writer's progress as last seen: (write_count, heartbeat), and when it last changed
+        self._progress = (int(header["write_count"]), int(header["heartbeat"]))
+        self._progress_at = time.monotonic()
         self._v: Optional[_Views] = _Views(self._shm, self.capacity)
         views = self._v
         for array in (
@@ -572,9 +617,23 @@ class PoseReader:
         closed = self.closed  # flag first: the count the writer left before closing is final
         return closed and self._next >= self.written
 
+    def writer_silent_s(self) -> float:
+        """Seconds since this reader last saw the writer's `write_count` or `heartbeat` change
+        (measured between calls: call it at least every second or so)."""
+        v = self._views()
+        self._shm.check_size(self._needed)  # type: ignore[union-attr]
+        now = time.monotonic()
+        progress = (int(v.write_count[0]), int(v.header["heartbeat"]))
+        if progress != self._progress:
+            self._progress, self._progress_at = progress, now
+        return now - self._progress_at
+
     def writer_alive(self) -> bool:
-        """Whether the writer process still exists (False after a crash that left the ring open)."""
-        return _pid_alive(self.writer_pid)
+        """Whether the writer still writes: False once its process is gone (a crash that left the
+        ring open), or once it showed no progress, no record and no heartbeat, for
+        WRITER_SILENT_S (a pid reused by another process, a writer stopped or hung)."""
+        silent = self.writer_silent_s()
+        return _pid_alive(self.writer_pid) and silent < WRITER_SILENT_S
 
     # --- reading -----------------------------------------------------------------------------
     def read(self, max_records: Optional[int] = None) -> List[PoseRecord]:
@@ -684,13 +743,20 @@ class PoseReader:
         return True
 
     def follow(self, poll: float = 0.002) -> Iterator[PoseRecord]:
-        """Every record from the current position until the writer closes the ring."""
+        """Every record from the current position until the writer closes the ring; WriterGone if
+        it stops without closing it (writer_alive)."""
+        last_check = time.monotonic()
         while True:
             records = self.read()
             yield from records
             if not records:
                 if self.eof:
                     return
+                now = time.monotonic()
+                if now - last_check >= HEARTBEAT_S:
+                    last_check = now
+                    if not self.writer_alive():
+                        raise WriterGone(self)
                 time.sleep(poll)
 
     def close(self) -> None:

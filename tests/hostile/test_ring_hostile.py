@@ -125,3 +125,70 @@ def test_truncated_segment_stops_readers_with_exit_2_and_the_writer_restores_it(
         assert "restored it" in werr
     finally:
         writer.kill()
+
+
+IDLE_WRITER = """
+import sys, time, numpy as np
+from s2m_embedded.ring import PoseWriter
+w = PoseWriter(sys.argv[1], 64)
+if sys.argv[3] == "keep":  # a crash must leave the segment behind: no resource tracker cleaning up after us
+    from multiprocessing import resource_tracker
+    resource_tracker.unregister(w._shm._name, "shared_memory")
+for i in range(3):
+    w.write(np.full((22, 3), i, np.float32), np.zeros(3, np.float32), i / 30.0)
+print("ready", flush=True)
+time.sleep(float(sys.argv[2]))  # alive, writing nothing
+for i in range(3, 5):
+    w.write(np.full((22, 3), i, np.float32), np.zeros(3, np.float32), i / 30.0)
+w.close()
+"""
+
+
+def _writer(name: str, idle_s: float, keep: bool = False) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-c", IDLE_WRITER, name, str(idle_s), "keep" if keep else "-"],
+                            stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(crafted.REPO)})
+    assert proc.stdout.readline().strip() == "ready"
+    return proc
+
+
+@pytest.mark.parametrize("pid", ["another live process", "init"])
+def test_an_open_ring_whose_writer_pid_lies_ends_tail_and_follow(name: str, pid: str) -> None:
+    """The writer was killed without closing the ring, and the header's writer_pid names a live
+    process that is not the writer (a reused pid): the stalled heartbeat ends the readers."""
+    import signal
+
+    from s2m_embedded.ring import WRITER_SILENT_S, PoseReader, WriterGone
+
+    writer = _writer(name, 60, keep=True)
+    writer.send_signal(signal.SIGKILL)
+    writer.wait()
+    bystander = subprocess.Popen(["sleep", "60"])
+    try:
+        poke(name, 48, "<I", bystander.pid if pid != "init" else 1)
+        proc, took = tail(name, "--from-start", timeout=30)
+        print(f"tail on a ring whose writer_pid lies ({pid}): exit {proc.returncode} in {took:.1f} s")
+        assert proc.returncode == 2, proc.stderr
+        assert len(proc.stdout.splitlines()) == 3  # what was written, then the end
+        assert len(proc.stderr.strip().splitlines()) == 1 and "no sign of life" in proc.stderr, proc.stderr
+        assert WRITER_SILENT_S <= took < WRITER_SILENT_S + 5, took
+        with PoseReader(name) as reader:
+            t0 = time.monotonic()
+            with pytest.raises(WriterGone, match="no sign of life"):
+                assert len(list(reader.follow())) == 3
+            assert WRITER_SILENT_S <= time.monotonic() - t0 < WRITER_SILENT_S + 2
+    finally:
+        bystander.kill()
+        bystander.wait()
+
+
+def test_a_live_writer_idle_longer_than_the_silence_limit_keeps_its_reader(name: str) -> None:
+    from s2m_embedded.ring import WRITER_SILENT_S
+
+    writer = _writer(name, WRITER_SILENT_S + 3)  # its heartbeat goes on meanwhile
+    try:
+        proc, took = tail(name, "--from-start", timeout=60)
+        assert proc.returncode == 0, proc.stderr
+        assert [line.split(",")[0] for line in proc.stdout.splitlines()] == [f'{{"seq":{i}' for i in range(5)]
+        assert writer.wait(timeout=20) == 0
+    finally:
+        writer.kill()
