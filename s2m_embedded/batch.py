@@ -1,11 +1,12 @@
 """Replay a whole corpus: every recording found, the same options and code path as `s2m replay`.
 
-A task is one recording: read (inputs.load_input), reconstructed window by window with the contact
-stage (replay.reconstruct_windows), its pose files written whole and atomically (sinks.ClipFiles,
-under OUTDIR with the input's relative name), checked (contact.consistency: skate in stance,
-contact agreement) and measured against the insoles' own gait report (walking distance vs the
-root path). The task's row (frames, duration, model sha256, options, time, figures, error) goes to
-`summary.csv` and `summary.json`, and into a sidecar `NAME.batch.json` written after the outputs:
+A task is one recording: read (inputs.load_input) and replayed by the function `s2m replay` uses
+(replay.replay_input: window by window with the contact stage, its pose files written whole and
+atomically under OUTDIR with the input's relative name, checked by contact.consistency for skate
+in stance and contact agreement, and measured against the insoles' own gait report: walking
+distance vs the root path), so a batch output is bit for bit the replay's. The task's row
+(frames, duration, model sha256, options, time, figures, error) goes to `summary.csv` and
+`summary.json`, and into a sidecar `NAME.batch.json` written after the outputs:
 a recording whose sidecar holds the same bundle sha256 and options, with its outputs present, is
 skipped on the next run. A failing recording becomes a row with its error; the others go on.
 
@@ -134,26 +135,6 @@ def sha256_file(path: Path) -> str:
 
 # ---- one recording -----------------------------------------------------------------------------
 
-def _root_path(root: np.ndarray) -> float:
-    floor = np.asarray(root, np.float64).reshape(-1, 3)[:, [0, 2]]
-    return float(np.linalg.norm(np.diff(floor, axis=0), axis=1).sum())
-
-
-def _insoles_distance(path: Path, kind: str) -> Tuple[Optional[float], Optional[int], str]:
-    """The gait report's walking distance and steps (device-rate samples: exports and sessions)."""
-    if kind not in ("opengo", "session"):
-        return None, None, "an .npz has no device-rate samples"
-    from firmware_bridge.errors import BridgeError
-    from firmware_bridge.gait_report import analyse
-
-    from .insole_gait import load_series
-    try:
-        report = analyse(load_series(path))
-    except (BridgeError, S2MError) as e:
-        return None, None, str(e)
-    return float(report.walking_distance_m), len(report.steps), ""
-
-
 def _finite(x: Any, digits: int = 4) -> Optional[float]:
     if x is None:
         return None
@@ -163,79 +144,40 @@ def _finite(x: Any, digits: int = 4) -> Optional[float]:
 
 def replay_recording(model: Any, model_file: Path, source: Path, outputs: Sequence[Path],
                      options: Dict[str, Any]) -> Tuple[Dict[str, Any], Any]:
-    """`s2m replay`'s work on one recording: (row of figures, the reconstructed Motion)."""
-    from .cli_args import resolve_sampling
-    from .contact import consistency
-    from .floor import FloorPlacement
+    """`s2m replay` on one recording (replay.replay_input, the same steps): (row of figures, the Motion)."""
     from .inputs import load_input
-    from .metrics import compute_metrics
-    from .outputs import event_records
-    from .replay import reconstruct_windows
-    from .sequence import FPS, Motion
-    from .sinks import ClipFiles
+    from .replay import replay_input
+    from .sequence import FPS
 
     t0 = time.monotonic()
     data = load_input(source, options.get("gain"), options.get("calibration"), options.get("max_gap"))
-    args = argparse.Namespace(recording=str(source), model=str(model_file), threads=1, pace=0.0,
-                              **{k: options.get(k) for k in ("steps", "sampler", "w", "seed", "hop")},
-                              vertical_th=bool(options.get("vertical_th")), contact=options.get("contact", "on"))
-    resolve_sampling(args, model, data.header)
-    frames = data.frames
-    F, W = len(frames), model.window
-    if F < W:
-        raise S2MError(f"{source}: {F} frames ({F / FPS:.2f} s at 30 Hz); the model needs at least {W}")
-    events = event_records(data.events, frames.t_s, FPS) if data.events else None
-    files = ClipFiles(list(outputs), config={}, skeleton=options.get("skeleton"), events=events)
-
-    floor = FloorPlacement()  # every output in the world frame of floor.py, as `s2m replay` writes it
-
-    def on_poses(part: Motion, done: int) -> None:
-        span = slice(part.start, part.start + len(part))
-        files.write(floor.place(part), frames.t_s[span], frames.flags[span], frames.features[span])
-
-    raw_parts: List[Motion] = []
-    try:
-        motion = reconstruct_windows(model, frames.features, steps=args.steps, sampler=args.sampler, w=args.w,
-                                     seed=args.seed, vertical_th=args.vertical_th, on_poses=on_poses,
-                                     contact=args.contact == "on", raw_parts=raw_parts, hop=args.hop)
-    except BaseException:
-        files.abort()
-        raise
-    motion = floor.place(motion)  # the offset the first window fixed
-    metrics = compute_metrics(motion.global_joints, data.truth, FPS) if data.truth is not None else None
-    files.config = {
-        "command": "s2m batch", "version": __version__, "source": str(source), "source_kind": data.kind,
-        "model": str(model_file), "model_name": model.config.get("name"), "normalizer_id": model.normalizer.id,
-        "window": model.window, "diffusion_T": model.diffusion_steps, "steps": int(motion.info["steps"]),
-        "sampler": args.sampler, "w": args.w, "seed": args.seed, "hop": args.hop,
-        "vertical_th": bool(args.vertical_th), "gain": data.gain, "calibration_s": data.calibration_s,
-        "fps": FPS, "frames": F, "dropped_frames": frames.dropped,
-        "held_frames": frames.held, "events": len(data.events), "contact": args.contact,
-        "max_gap_s": data.max_gap_s, "clock_gaps": data.clock_gaps,
-    }  # what `s2m replay` records, so that either file says how it was made
-    files.metrics = metrics
-    written = files.close()
-    if files.failed:
-        raise S2MError("; ".join(f"output {p} failed ({r})" for p, r in files.failed.items()))
-    checks = consistency(motion.global_joints, frames.features)
-    raw = consistency(Motion.concat(raw_parts).global_joints, frames.features) if args.contact == "on" else checks
-    distance, steps, why = _insoles_distance(source, data.kind)
-    root_path = _root_path(motion.root)
+    sampling = argparse.Namespace(**{k: options.get(k) for k in ("steps", "sampler", "w", "seed", "hop")},
+                                  vertical_th=bool(options.get("vertical_th")), contact=options.get("contact", "on"))
+    result = replay_input(model, model_file, data, sampling, list(outputs), command="s2m batch", source=source,
+                          skeleton=options.get("skeleton"))
+    if result.failed:
+        raise S2MError("; ".join(f"output {p} failed ({r})" for p, r in result.failed.items()))
+    checks = result.checks
+    raw = result.raw_checks if result.raw_checks is not None else checks
+    F = len(data.frames)
+    distance, root_path = result.insoles_distance_m, result.root_path_m
     wall = time.monotonic() - t0
     row: Dict[str, Any] = {
         "status": "ok", "kind": data.kind, "frames": F, "duration_s": round(F / FPS, 3),
-        "steps": int(motion.info["steps"]), "time_s": round(wall, 3), "speed_x": _finite(F / FPS / max(wall, 1e-9), 2),
+        "steps": int(result.info["steps"]), "time_s": round(wall, 3),
+        "speed_x": _finite(F / FPS / max(wall, 1e-9), 2),
         "skate_cm_s": _finite(checks["skate"]), "agreement_pct": _finite(checks["agreement"], 2),
         "raw_skate_cm_s": _finite(raw["skate"]), "raw_agreement_pct": _finite(raw["agreement"], 2),
-        "root_path_m": _finite(root_path), "insoles_distance_m": _finite(distance), "insoles_steps": steps,
+        "root_path_m": _finite(root_path), "insoles_distance_m": _finite(distance),
+        "insoles_steps": result.insoles_steps,
         "distance_ratio": _finite(root_path / distance, 3) if distance else None,
-        "outputs": [p.name for p in written], "error": "",
+        "outputs": [p.name for p in result.written], "error": "",
     }
-    if why:
-        row["insoles_note"] = why
-    if metrics is not None:
-        row["metrics"] = {k: _finite(v) for k, v in metrics.items()}
-    return row, motion
+    if result.insoles_note:
+        row["insoles_note"] = result.insoles_note
+    if result.metrics is not None:
+        row["metrics"] = {k: _finite(v) for k, v in result.metrics.items()}
+    return row, result.motion
 
 
 def compare_motions(a: Any, b: Any, row_a: Dict[str, Any], row_b: Dict[str, Any]) -> Dict[str, Any]:

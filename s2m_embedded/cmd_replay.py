@@ -27,9 +27,9 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List, TextIO
+from typing import List, Optional, TextIO
 
-from . import __version__, network
+from . import network
 from .cli_args import (
     add_gain_argument,
     add_model_arguments,
@@ -38,20 +38,17 @@ from .cli_args import (
     check_output_args,
     check_threads_arg,
     model_path,
-    resolve_sampling,
 )
-from .contact import consistency, format_consistency
+from .contact import format_consistency
 from .errors import S2MError
-from .floor import FloorPlacement
-from .inputs import ReplayInput, load_input
+from .inputs import load_input
 from .insole_gait import distance_line
-from .metrics import compute_metrics, format_metrics
-from .model import Model, load_model
-from .outputs import event_records
-from .replay import reconstruct_windows
+from .metrics import format_metrics
+from .model import load_model
+from .replay import check_input, replay_input
 from .ring import PoseWriter
-from .sequence import FPS, Motion, plan_windows
-from .sinks import ClipFiles, PoseSink, RingSink, abort_all
+from .sequence import FPS, plan_windows
+from .sinks import PoseSink, RingSink
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -109,20 +106,6 @@ class Progress:
             self.stream.flush()
 
 
-def _config(args: argparse.Namespace, model: Model, model_file: Path, data: ReplayInput,
-            steps: int) -> Dict[str, Any]:
-    return {
-        "command": "s2m replay", "version": __version__, "source": str(args.recording), "source_kind": data.kind,
-        "model": str(model_file), "model_name": model.config.get("name"), "normalizer_id": model.normalizer.id,
-        "window": model.window, "diffusion_T": model.diffusion_steps, "steps": steps, "sampler": args.sampler,
-        "w": args.w, "seed": args.seed, "hop": args.hop, "vertical_th": bool(args.vertical_th), "gain": data.gain,
-        "calibration_s": data.calibration_s, "fps": FPS,
-        "max_gap_s": data.max_gap_s, "clock_gaps": data.clock_gaps,
-        "frames": len(data.frames), "dropped_frames": data.frames.dropped,
-        "held_frames": data.frames.held, "events": len(data.events), "contact": args.contact,
-    }
-
-
 class Stopped(KeyboardInterrupt):
     """SIGINT or SIGTERM: unwinds the replay like Ctrl-C (every `except BaseException` cleans up)."""
 
@@ -173,22 +156,14 @@ def _run(args: argparse.Namespace, signals: _Signals) -> int:
     data = load_input(path, args.gain, args.calibration, args.max_gap)
     model_file = model_path(args.model, data.header.get("Model"))
     model = load_model(model_file, threads=args.threads)
-    resolve_sampling(args, model, data.header)
-    F, W = len(data.frames), model.window
     for note in data.notes:
         print(f"s2m replay: {path}: {note}", file=err)
-    if F < W:
-        raise S2MError(f"{path}: {F} frames ({F / FPS:.2f} s at 30 Hz) after dropping {data.frames.dropped} "
-                       f"without both insoles; the model needs at least {W}: use a longer recording")
+    check_input(model, data, args, path)  # before any ring or network sink is opened
     if not outputs and args.ring is None and not network.wanted(args):
         print("s2m replay: no -o or --ring given: reconstructing for the summary only", file=err)
     if args.view is not None and args.pace == 0:
         args.pace = 1.0  # at once, a browser would see only the last pose
         print("s2m replay: --view: poses published at real time (--pace 1)", file=err)
-    total_windows = len(plan_windows(F, W, args.hop))
-    progress = Progress(total_windows, err, "s2m replay", enabled=not args.quiet and args.view is None)
-    frames = data.frames
-    events = event_records(data.events, frames.t_s, FPS) if data.events else None
     ring_name = network.ring_name(args)
     net = network.NetworkOutputs(args, pace=args.pace, report=lambda line: print(f"s2m replay: {line}", file=err)) \
         if network.wanted(args) else None
@@ -201,78 +176,65 @@ def _run(args: argparse.Namespace, signals: _Signals) -> int:
         if net is not None:
             net.abort()
         raise
-    files = ClipFiles(outputs, config={}, skeleton=args.skeleton, events=events)
     # the network sinks only queue what they get: before a paced ring, which sleeps until each pose is due
     sinks: List[PoseSink] = (net.before_ring + net.after_ring if net is not None else []) \
-        + ([ring] if ring is not None else []) + [files]
+        + ([ring] if ring is not None else [])
+    progress: Optional[Progress] = None
 
-    t0 = time.monotonic()
-    floor = FloorPlacement()  # every output in the world frame of floor.py
-
-    def on_poses(part: Motion, done: int) -> None:
-        placed = floor.place(part)
-        span = slice(part.start, part.start + len(part))
-        for sink in sinks:
-            sink.write(placed, frames.t_s[span], frames.flags[span], frames.features[span])
+    def on_window(done: int) -> None:
+        nonlocal progress
+        if progress is None:
+            progress = Progress(len(plan_windows(len(data.frames), model.window, args.hop)), err, "s2m replay",
+                                enabled=not args.quiet and args.view is None)
         progress.update(done)
 
-    raw_parts: List[Motion] = []
+    t0 = time.monotonic()
     try:
-        motion = reconstruct_windows(model, frames.features, steps=args.steps, sampler=args.sampler, w=args.w,
-                                     seed=args.seed, vertical_th=args.vertical_th, on_poses=on_poses,
-                                     contact=args.contact == "on", raw_parts=raw_parts, hop=args.hop)
+        # each file is written whole or not at all: a signal from then on waits until they are
+        result = replay_input(model, model_file, data, args, outputs, command="s2m replay", source=path,
+                              skeleton=args.skeleton, sinks=sinks, on_window=on_window,
+                              before_files=lambda: setattr(signals, "deferred", True))
     except BaseException:
-        abort_all(sinks)
+        if progress is not None:
+            progress.close()
         if net is not None:
             net.abort()
         raise
-    finally:
+    if progress is not None:
         progress.close()
-    if ring is not None:
-        ring.close()
     if net is not None:
-        for sink in net.after_ring:
-            sink.close()
         net.close()
     wall = time.monotonic() - t0
-    motion = floor.place(motion)  # the offset the first window fixed
-    steps = int(motion.info["steps"])
-    metrics = compute_metrics(motion.global_joints, data.truth, FPS) if data.truth is not None else None
-    files.config = _config(args, model, model_file, data, steps)
-    files.metrics = metrics
-    signals.deferred = True  # each file is written whole or not at all: let them finish
-    written = files.close()
     if signals.pending:
         name = signal.Signals(signals.pending[0]).name
-        done = ", ".join(str(p) for p in written) or "none"
+        done = ", ".join(str(p) for p in result.written) or "none"
         print(f"s2m replay: stopped by {name} while writing the outputs (written: {done})", file=err)
         return 128 + signals.pending[0]
     signals.deferred = False
+    motion, frames = result.motion, data.frames
+    F, steps = len(frames), int(result.info["steps"])
     duration = F / FPS
-    print(f"s2m replay: {path.name}: {F} frames ({duration:.2f} s at 30 Hz), {motion.info['windows']} windows "
+    print(f"s2m replay: {path.name}: {F} frames ({duration:.2f} s at 30 Hz), {result.info['windows']} windows "
           f"x {steps} steps ({args.sampler}, w {args.w:g}), hop {args.hop}, in {wall:.2f} s = "
           f"{duration / max(wall, 1e-9):.1f}x real time", file=err)
-    print(f"s2m replay: {distance_line(path, data.kind, motion.root)}", file=err)
+    distance = distance_line(result.root_path_m, result.insoles_distance_m, result.insoles_steps, result.insoles_note)
+    print(f"s2m replay: {distance}", file=err)
     if frames.dropped or frames.held:
         print(f"s2m replay: input: {frames.dropped} frames dropped (an insole that never sent), "
               f"{frames.held} frames with a silent insole held", file=err)
-    if written:
-        print(f"s2m replay: wrote {', '.join(str(p) for p in written)}", file=err)
+    if result.written:
+        print(f"s2m replay: wrote {', '.join(str(p) for p in result.written)}", file=err)
     if ring is not None:
         print(f"s2m replay: published {len(motion)} poses to ring {ring.name!r} (now closed)", file=err)
-    checks = consistency(motion.global_joints, frames.features)
-    raw = Motion.concat(raw_parts)
-    if args.contact == "on":
-        raw_checks = consistency(raw.global_joints, frames.features)
-        print(f"s2m replay: contact stage: {format_consistency(checks, raw_checks)}", file=err)
+    if result.raw_checks is not None:
+        print(f"s2m replay: contact stage: {format_consistency(result.checks, result.raw_checks)}", file=err)
     else:
-        print(f"s2m replay: no contact stage: {format_consistency(checks)}", file=err)
-    if metrics is not None:
-        print(f"s2m replay: vs ground truth: {format_metrics(metrics)}", file=err)
-        if args.contact == "on":
-            raw_metrics = compute_metrics(raw.global_joints, data.truth, FPS)
-            print(f"s2m replay:   without the contact stage: {format_metrics(raw_metrics)}", file=err)
-        print(json.dumps({"metrics": metrics}), file=sys.stdout)
-    for p, reason in files.failed.items():
+        print(f"s2m replay: no contact stage: {format_consistency(result.checks)}", file=err)
+    if result.metrics is not None:
+        print(f"s2m replay: vs ground truth: {format_metrics(result.metrics)}", file=err)
+        if result.raw_metrics is not None:
+            print(f"s2m replay:   without the contact stage: {format_metrics(result.raw_metrics)}", file=err)
+        print(json.dumps({"metrics": result.metrics}), file=sys.stdout)
+    for p, reason in result.failed.items():
         print(f"s2m replay: error: output {p} failed ({reason}); the other outputs were written", file=err)
-    return 1 if files.failed else 0
+    return 1 if result.failed else 0

@@ -6,7 +6,7 @@ session files (an `.npz` of 30 Hz frames has none), then analysed by firmware_br
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Dict
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 
@@ -33,16 +33,28 @@ def load_series(path: Path) -> Dict[str, InsoleSeries]:
     return series_from_recording(read_opengo(path, fill="keep", trim=False))
 
 
-def distance_line(path: Path, kind: str, root: np.ndarray) -> str:
-    """`s2m replay`'s comparison: the reconstruction's root path on the floor beside the distance
-    the insoles' own gait report measures (device-rate samples: OpenGo exports and session files)."""
+def root_path_m(root: np.ndarray) -> float:
+    """The length of the root's path on the floor (x, z), metres."""
     floor = np.asarray(root, np.float64).reshape(-1, 3)[:, [0, 2]]
-    root_path = float(np.linalg.norm(np.diff(floor, axis=0), axis=1).sum())
+    return float(np.linalg.norm(np.diff(floor, axis=0), axis=1).sum())
+
+
+def insoles_distance(path: Path, kind: str) -> Tuple[Optional[float], Optional[int], str]:
+    """(walking distance m, steps, "") of the insoles' own gait report of a recording, or (None,
+    None, why not): it needs device-rate samples, which OpenGo exports and session files have."""
     if kind not in ("opengo", "session"):
-        return f"root path {root_path:.2f} m (an .npz has no device-rate samples for the insoles' own distance)"
+        return None, None, "an .npz has no device-rate samples for the insoles' own distance"
     try:
         report = analyse(load_series(path))
     except (BridgeError, S2MError) as e:
-        return f"root path {root_path:.2f} m; insoles' distance not measured ({e})"
-    return (f"root path {root_path:.2f} m; insoles (s2m gait): {report.walking_distance_m:.2f} m walked in "
-            f"{len(report.steps)} steps")
+        return None, None, f"insoles' distance not measured ({e})"
+    return float(report.walking_distance_m), len(report.steps), ""
+
+
+def distance_line(root_path: float, distance: Optional[float], steps: Optional[int], note: str) -> str:
+    """`s2m replay`'s comparison: the reconstruction's root path on the floor beside the distance
+    the insoles' own gait report measures (`insoles_distance`)."""
+    if distance is None:
+        return f"root path {root_path:.2f} m ({note})" if note.startswith("an .npz") else \
+            f"root path {root_path:.2f} m; {note}"
+    return f"root path {root_path:.2f} m; insoles (s2m gait): {distance:.2f} m walked in {steps} steps"
