@@ -11,7 +11,8 @@ fraction of it. The shared OpenGo walks of one subject give W = 829 N and 815 N.
 
 Per foot:
 1. Gaps. Lost samples are bridged by linear interpolation when shorter than `max_gap_s`; a longer
-   gap splits the series into runs and no event is placed across it.
+   gap (lost samples, a clock gap) splits the series into runs: no event is placed across it, and
+   nothing that spans it (a swing, a stride, a step of either foot) is measured (`FootEvents.gaps`).
 2. Contact state, a Schmitt trigger: stance begins where f > on_frac * W and lasts until
    f < off_frac * W (on 15 %, off 3 % of W). A light touch in swing (a toe scuffing the floor, a
    heel brushing it: the recordings have 30-70 N blips) never reaches the on level; swing noise
@@ -93,6 +94,13 @@ class FootEvents:
     end_s: np.ndarray  # [S] stance ends
     start_is_ic: np.ndarray  # [S] bool
     end_is_to: np.ndarray  # [S] bool
+    # [G, 2] (last sample before, first after) of each gap longer than max_gap_s between real samples
+    gaps: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    def gap_between(self, a: float, b: float) -> bool:
+        """Whether a gap of this foot's samples lies (partly) between times a and b."""
+        g = self.gaps
+        return bool(np.any((g[:, 0] < b) & (g[:, 1] > a)))
 
     @property
     def initial_contact_s(self) -> np.ndarray:
@@ -256,7 +264,20 @@ def detect_foot(side: str, t_s: np.ndarray, force: np.ndarray, load: float,
             stances += _run_stances(t[rows], bridged[rows], load, cfg)
     arr = np.array(stances, np.float64).reshape(-1, 4)
     return FootEvents(side=side, t_s=t, force=bridged, start_s=arr[:, 0], end_s=arr[:, 1],
-                      start_is_ic=arr[:, 2].astype(bool), end_is_to=arr[:, 3].astype(bool))
+                      start_is_ic=arr[:, 2].astype(bool), end_is_to=arr[:, 3].astype(bool),
+                      gaps=sample_gaps(t[np.isfinite(f)], cfg.max_gap_s))
+
+
+def sample_gaps(t: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """[G, 2] (before, after) of the steps between consecutive sample times `t` longer than max_gap_s."""
+    t = np.asarray(t, np.float64)
+    k = np.nonzero(np.diff(t) > max_gap_s)[0]
+    return np.stack([t[k], t[k + 1]], axis=1) if len(k) else np.zeros((0, 2))
+
+
+def gap_between(events: GaitEvents, a: float, b: float) -> bool:
+    """Whether either foot's samples have a gap between times a and b (nothing spanning it is measured)."""
+    return any(foot.gap_between(a, b) for foot in events.feet.values())
 
 
 def detect_events(series: Dict[str, Tuple[np.ndarray, np.ndarray]], config: Optional[EventConfig] = None,
@@ -313,7 +334,7 @@ def strides(events: GaitEvents, max_stride_s: float = MAX_STRIDE_S) -> List[Stri
             if not (foot.start_is_ic[i] and foot.end_is_to[i] and foot.start_is_ic[i + 1]):
                 continue
             ic, to, nxt = foot.start_s[i], foot.end_s[i], foot.start_s[i + 1]
-            if nxt - ic > max_stride_s:
+            if nxt - ic > max_stride_s or gap_between(events, ic, nxt):
                 continue
             # both in stance = this foot's stance part of the stride intersected with the other's stances
             ds = _overlap(other.start_s, other.end_s, ic, to)
@@ -326,7 +347,8 @@ def step_times(events: GaitEvents, max_stride_s: float = MAX_STRIDE_S) -> np.nda
     """[K] seconds from each IC to the next IC when that one is the other foot's (within half a stride)."""
     ics = [(t, s) for s in SIDES for t in events.feet[s].initial_contact_s]
     ics.sort()
-    out = [b[0] - a[0] for a, b in zip(ics[:-1], ics[1:]) if a[1] != b[1] and b[0] - a[0] <= max_stride_s / 2]
+    out = [b[0] - a[0] for a, b in zip(ics[:-1], ics[1:])
+           if a[1] != b[1] and b[0] - a[0] <= max_stride_s / 2 and not gap_between(events, a[0], b[0])]
     return np.asarray(out, np.float64)
 
 

@@ -11,6 +11,12 @@ Walking distance = the mean over both feet of the sum of their stride lengths (e
 covers the whole path, from standing to standing). Walking time = the union of all swings of
 both feet, pauses shorter than `max_pause_s` (double support) included; mean speed = walking
 distance / walking time. Cadence: `gait_events.gait_timing`.
+
+Gaps. Where a foot's samples stop for longer than the events' `max_gap_s` (lost samples; a clock
+gap, when the device clock jumped or the insoles were silent), nothing is integrated across: a
+swing, stride time, stride length or step of either foot that spans it is not measured (neither
+in the distance nor in the walking time or cadence), and `duration_s` leaves such gaps out. The
+INS's velocity is reset at every stance, so the strides after a gap are measured as usual.
 """
 from __future__ import annotations
 
@@ -23,7 +29,15 @@ import numpy as np
 from .errors import BridgeError
 from .features import ACC, FEATURES_PER_SIDE, FORCE, GYRO, SIDES, side_offset
 from .foot_ins import FootTrack, foot_ins
-from .gait_events import MAX_STRIDE_S, EventConfig, GaitEvents, detect_events, gait_timing
+from .gait_events import (
+    MAX_STRIDE_S,
+    EventConfig,
+    GaitEvents,
+    detect_events,
+    gait_timing,
+    gap_between,
+    sample_gaps,
+)
 from .opengo import Recording
 from .samples import Sample
 
@@ -135,7 +149,8 @@ def _walking_time(events: GaitEvents, max_pause_s: float) -> float:
     swings = []
     for foot in events.feet.values():
         for i in range(1, len(foot.start_s)):
-            if foot.end_is_to[i - 1] and foot.start_is_ic[i]:
+            if foot.end_is_to[i - 1] and foot.start_is_ic[i] and not gap_between(events, foot.end_s[i - 1],
+                                                                                   foot.start_s[i]):
                 swings.append((foot.end_s[i - 1], foot.start_s[i]))
     if not swings:
         return 0.0
@@ -164,29 +179,38 @@ def analyse(series: Dict[str, InsoleSeries], config: Optional[EventConfig] = Non
         tracks[side] = track
         zupt_of = {int(st): j for j, st in enumerate(track.zupt_stance)}
         lengths = track.stride_length_m
-        distance[side] = float(lengths.sum())
+        # a stride whose swing spans a gap of either foot's samples was not measured: the INS
+        # integrated the gap's time
+        t_zupt = track.t_s[track.zupt] if len(track.zupt) else np.zeros((0, 2))
+        measured = np.array([not gap_between(events, t_zupt[j, 1], t_zupt[j + 1, 0]) for j in range(len(lengths))],
+                            bool)
+        distance[side] = float(lengths[measured].sum())
         for i in range(1, len(foot.start_s)):
             if not (foot.end_is_to[i - 1] and foot.start_is_ic[i]):
                 continue
             ic, to = float(foot.start_s[i]), float(foot.end_s[i - 1])
+            if gap_between(events, to, ic):
+                continue  # a swing not seen whole: no step
             j0, j1 = zupt_of.get(i - 1), zupt_of.get(i)
             length = heading = None
-            if j0 is not None and j1 == j0 + 1:
+            if j0 is not None and j1 == j0 + 1 and measured[j0]:
                 length, heading = float(lengths[j0]), float(track.heading_change_deg[j0])
             stride_time = None
-            if foot.start_is_ic[i - 1] and ic - foot.start_s[i - 1] <= max_stride_s:
+            if (foot.start_is_ic[i - 1] and ic - foot.start_s[i - 1] <= max_stride_s
+                    and not gap_between(events, float(foot.start_s[i - 1]), ic)):
                 stride_time = ic - float(foot.start_s[i - 1])
             velocity = length / stride_time if length is not None and stride_time else None
             steps.append(Step(side, ic, to, length, velocity, stride_time, heading))
     steps.sort(key=lambda s: s.initial_contact_s)
     walking_time = _walking_time(events, max_pause_s)
     walking_distance = float(np.mean([distance[s] for s in SIDES]))
-    t_all = np.concatenate([series[s].t_s for s in SIDES])
+    t_all = np.unique(np.concatenate([series[s].t_s for s in SIDES]))
+    covered = float(np.diff(t_all).sum() - np.diff(sample_gaps(t_all, events.config.max_gap_s), axis=1).sum())
     return GaitReport(
         events=events, tracks=tracks, steps=steps, timing=gait_timing(events, max_stride_s),
         walking_distance_m=walking_distance, walking_time_s=walking_time,
         mean_speed_m_s=walking_distance / walking_time if walking_time > 0 else None,
-        duration_s=float(t_all.max() - t_all.min()), foot_distance_m=distance,
+        duration_s=covered, foot_distance_m=distance,
     )
 
 

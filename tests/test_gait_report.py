@@ -351,3 +351,36 @@ def test_replay_prints_the_insoles_distance_beside_the_root_path(tmp_path):
     assert done.returncode == 0, done.stderr
     line = next(x for x in done.stderr.splitlines() if "root path" in x)
     assert "insoles (s2m gait): 10.15 m walked in 12 steps" in line, line
+
+
+@pytest.mark.parametrize("jump_s", [8.0, 1000.0])
+def test_a_clock_gap_mid_walk_adds_no_distance_time_or_strides(tmp_path, jump_s):
+    """The device clock jumps (or both insoles fall silent) while walking: `s2m gait` measures
+    the walk on either side of the gap and nothing across it."""
+    from dataclasses import replace
+
+    segments = [("stand", 1.5), ("walk", 7.0), ("stand", 1.5), ("walk", 10.0)]
+    samples = list(make_clip(20.0, seed=3, stand_first_s=1.5, segments=segments).samples())
+    at_us = 6_000_000  # mid stride of the first walk
+    shift = int(jump_s * 1e6)
+
+    def report(name, rows):
+        rec = SessionRecorder(tmp_path / name, {"Clock": "device"})
+        for s in rows:
+            assert rec.add(s)
+        path = rec.close()
+        proc = subprocess.run([sys.executable, "-m", "s2m_embedded.cli", "gait", str(path), "--json"], cwd=REPO,
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout)
+
+    plain = report("plain.txt", samples)
+    jumped = report("jump.txt", [replace(s, t_us=s.t_us + shift) if s.t_us >= at_us else s for s in samples])
+    t_gap = at_us / 1e6
+    assert not [s for s in jumped["steps"] if s["toe_off_s"] < t_gap + jump_s and s["initial_contact_s"] > t_gap]
+    # at most one stride per foot, the ones across the gap, is left out of the distance (mean of the feet)
+    stride = max(s["stride_length_m"] or 0 for s in plain["steps"])
+    assert plain["walking_distance_m"] - stride - 0.01 <= jumped["walking_distance_m"] <= plain["walking_distance_m"]
+    assert jumped["mean_speed_m_s"] == pytest.approx(plain["mean_speed_m_s"], rel=0.03)
+    assert jumped["cadence_strides_per_min"] == pytest.approx(plain["cadence_strides_per_min"], rel=0.02)
+    assert len(jumped["steps"]) >= len(plain["steps"]) - 2
