@@ -18,15 +18,22 @@ A window's poses come at once; one thread sends every sink's poses paced at the 
 session never waits for the network (a backlog of more than 2 s goes four times faster until it is
 shorter, spread out still: a burst would overflow the receivers' socket buffers). Its queue is
 bounded: when poses come faster than they can be sent the oldest are dropped and counted. A
-consumer that is not there costs a counter: a send that fails (ECONNREFUSED after an ICMP
-port-unreachable, a full socket buffer, no route) is counted as lost, never raised. `status()`
-gives the rate and the loss for the status line.
+consumer that is not there costs a counter, never the session: a send that fails is counted as
+lost, never raised. A full socket buffer loses that pose only. Any other failure (ECONNREFUSED
+after an ICMP port-unreachable: the UDP socket is connected so that the kernel reports it; no
+route; a host that is down) means the consumer is unreachable: one warning line, then the sink
+backs off (no sends; the poses that come due meanwhile are lost, counted, and never sent late)
+and tries again on a fresh socket after 0.25 s, then 0.5, 1, 2 and at most 4 s between tries.
+Once sends go through again (three in a row: a refused datagram shows only on the send after it)
+one line says so, with the time it was unreachable and the poses lost meanwhile. `status()` gives
+the rate and the loss for the status line (and `UNREACHABLE` while backing off).
 """
 from __future__ import annotations
 
 import collections
 import errno
 import socket
+import sys
 import threading
 import time
 from pathlib import Path
@@ -48,6 +55,9 @@ CATCH_UP_SPEED = 4.0
 SLACK_S = 0.005  # a pose due this soon goes now: the sinks' sends share one wake-up
 LSL_CHANNELS = 73
 JSON_DECIMALS = 5  # as `s2m tail`'s default
+BACKOFF_S = (0.25, 4.0)  # an unreachable consumer: first and longest wait between tries, doubling
+RECOVERED_SENDS = 3  # sends in a row that must go through before a consumer counts as back
+TRANSIENT = {errno.EAGAIN, errno.EWOULDBLOCK, errno.ENOBUFS, errno.EINTR}  # a full buffer: that pose only
 
 
 def parse_publish(spec: str) -> Tuple[str, Any]:
@@ -115,9 +125,20 @@ class PacedSink:
 
     label = "net"
 
-    def __init__(self, *, fps: float = FPS, pace: float = 1.0) -> None:
+    def __init__(self, *, fps: float = FPS, pace: float = 1.0, report: Optional[Callable[[str], None]] = None,
+                 backoff: Tuple[float, float] = BACKOFF_S) -> None:
         self.fps = float(fps)
         self.pace = float(pace)
+        self.report = report  # warnings (unreachable, back again), from the sender thread; else stderr
+        self.backoff = (float(backoff[0]), float(backoff[1]))
+        self.retry_at: Optional[float] = None  # while unreachable: when the next try may go
+        self.delay = self.backoff[0]  # the wait before the next try after a failed one
+        self.down_since: Optional[float] = None  # the first failure of the current outage
+        self.outages = 0  # times the consumer became unreachable
+        self.tries: List[float] = []  # when each try after a wait went (the last 64)
+        self._good = 0  # sends in a row that went through since the outage began
+        self._lost_down = 0  # poses lost in the current outage
+        self._closed = False  # aborted: a send the sender thread had already taken goes nowhere
         self._queue: Deque[Any] = collections.deque()  # each pose, encoded for _send
         self._limit = max(64, int(QUEUE_S * self.fps))
         self._due = 0.0  # when the next pose may go
@@ -149,16 +170,18 @@ class PacedSink:
         pass
 
     def close(self) -> List[Path]:
-        """Send what is queued (paced, at most a few seconds more), then stop."""
+        """Send what is queued (paced, at most a few seconds more; nothing more to an unreachable
+        consumer), then stop."""
         deadline = time.monotonic() + CATCH_UP_S + QUEUE_S / CATCH_UP_SPEED + 1.0
         with self._pacer.cond:
-            while self._queue and time.monotonic() < deadline:
+            while self._queue and self.down_since is None and time.monotonic() < deadline:
                 self._pacer.cond.wait(0.1)
         self.abort()
         return []
 
     def abort(self) -> None:
         with self._pacer.cond:
+            self._closed = True
             if self in self._pacer.sinks:
                 self._pacer.sinks.remove(self)
             self.lost += len(self._queue)
@@ -175,11 +198,18 @@ class PacedSink:
         why = ""
         if self.errors:
             why = " (" + ", ".join(f"{k} {v}" for k, v in self.errors.most_common(2)) + ")"
-        return f"{self.label} {rate:.1f}/s lost {self.lost}{why}"
+        down = self.down_since
+        state = f" UNREACHABLE {now - down:.0f} s" if down is not None else ""
+        return f"{self.label} {rate:.1f}/s lost {self.lost}{why}{state}"
 
     def summary(self) -> str:
-        return f"{self.label}: sent {self.sent} poses, lost {self.lost}" + (
+        text = f"{self.label}: sent {self.sent} poses, lost {self.lost}" + (
             " (" + ", ".join(f"{k} {v}" for k, v in self.errors.most_common()) + ")" if self.errors else "")
+        if self.outages:
+            text += f"; unreachable {self.outages} time{'s' * (self.outages > 1)}"
+            if self.down_since is not None:
+                text += f", still at the end ({time.monotonic() - self.down_since:.1f} s)"
+        return text
 
     # -- called by the pacer -----------------------------------------------------------------
     def _take_due(self, now: float) -> bool:
@@ -197,12 +227,60 @@ class PacedSink:
         return False
 
     def _deliver(self, item: Any) -> None:
+        now = time.monotonic()
+        if self._closed:
+            self.lost += 1
+            return
+        if self.retry_at is not None:
+            if now < self.retry_at:  # backing off: this pose is lost, not sent late
+                self.lost += 1
+                self._lost_down += 1
+                return
+            self.retry_at = None  # a try, on a fresh transport (_reset_transport closed the old one)
+            self.tries = (self.tries + [now])[-64:]
         try:
             self._send(item)
-            self.sent += 1
         except OSError as e:
             self.lost += 1
             self.errors[errno.errorcode.get(e.errno or 0, type(e).__name__)] += 1
+            if e.errno not in TRANSIENT and not self._closed:
+                self._unreachable(now, e)
+            return
+        self.sent += 1
+        if self.down_since is not None:
+            self._good += 1
+            if self._good >= RECOVERED_SENDS:
+                self._say(f"{self.label}: sending again after {now - self.down_since:.1f} s unreachable "
+                          f"({self._lost_down} poses lost meanwhile)")
+                self.down_since = None
+                self.delay = self.backoff[0]
+
+    def _unreachable(self, now: float, e: OSError) -> None:
+        """A failed send that is not a full buffer: back off (growing, bounded), reconnect to try again."""
+        self._reset_transport()
+        self._good = 0
+        self._lost_down += 1
+        if self.down_since is None:
+            self.down_since = now
+            self.outages += 1
+            self._lost_down = 1
+            self.delay = self.backoff[0]
+            name = errno.errorcode.get(e.errno or 0, type(e).__name__)
+            self._say(f"warning: {self.label} unreachable ({name}: {e.strerror or e}); the session goes on, "
+                      f"poses for it are dropped and it is tried again every {self.backoff[0]:g} s, "
+                      f"growing to {self.backoff[1]:g} s")
+        else:
+            self.delay = min(self.delay * 2.0, self.backoff[1])
+        self.retry_at = now + self.delay
+
+    def _say(self, line: str) -> None:
+        try:
+            if self.report is not None:
+                self.report(line)
+            else:
+                print(f"s2m: {line}", file=sys.stderr, flush=True)
+        except Exception:  # a warning that cannot be shown must not stop the sender thread
+            pass
 
     def _encode(self, start: int, t: np.ndarray, flags: np.ndarray, joints: np.ndarray,
                 root: np.ndarray) -> List[Any]:
@@ -211,6 +289,9 @@ class PacedSink:
 
     def _send(self, item: Any) -> None:
         raise NotImplementedError
+
+    def _reset_transport(self) -> None:
+        """After a failure: the next send starts on a fresh transport (a reconnect)."""
 
     def _close_transport(self) -> None:
         pass
@@ -225,19 +306,41 @@ class _Datagrams(PacedSink):
             raise S2MError(f"--publish {self.scheme}://{host}:{port}: cannot resolve {host!r} ({e.strerror}); "
                            "give an IP address or a known host name") from None
         self.address = sockaddr
-        self.sock = socket.socket(family, socket.SOCK_DGRAM)
-        self.sock.setblocking(False)  # a full buffer is a lost pose, never a wait
+        self.family = family
+        self.sock: Optional[socket.socket] = None  # connected on the first send, again after a failure
+        self._sock_lock = threading.Lock()  # the sender thread opens it, close() may come from another
         self.label = f"{self.scheme}://{host}:{port}"
         super().__init__(**kw)
 
     scheme = "udp"
 
     def _send(self, item: List[bytes]) -> None:
+        sock = self.sock
+        if sock is None:
+            sock = socket.socket(self.family, socket.SOCK_DGRAM)
+            sock.setblocking(False)  # a full buffer is a lost pose, never a wait
+            try:
+                # connected: the kernel then reports an ICMP port- or host-unreachable on the next send
+                sock.connect(self.address)
+            except OSError:
+                sock.close()
+                raise
+            with self._sock_lock:
+                if self._closed:  # aborted meanwhile: this pose goes nowhere
+                    sock.close()
+                    raise OSError(errno.EBADF, "the sink is closed")
+                self.sock = sock
         for d in item:
-            self.sock.sendto(d, self.address)
+            sock.send(d)
+
+    def _reset_transport(self) -> None:
+        self._close_transport()
 
     def _close_transport(self) -> None:
-        self.sock.close()
+        with self._sock_lock:
+            sock, self.sock = self.sock, None
+        if sock is not None:
+            sock.close()
 
 
 class UdpJsonSink(_Datagrams):
@@ -314,8 +417,9 @@ class LslSink(PacedSink):
         self.outlet = None
 
 
-def make_sink(spec: str, *, fps: float = FPS, pace: float = 1.0) -> PacedSink:
+def make_sink(spec: str, *, fps: float = FPS, pace: float = 1.0, report: Optional[Callable[[str], None]] = None,
+              backoff: Tuple[float, float] = BACKOFF_S) -> PacedSink:
     kind, where = parse_publish(spec)
     factory: Callable[..., PacedSink] = {"udp": UdpJsonSink, "osc": OscSink, "lsl": LslSink}[kind]
-    return factory(where, fps=fps, pace=pace)
+    return factory(where, fps=fps, pace=pace, report=report, backoff=backoff)
 

@@ -56,7 +56,7 @@ class NetworkOutputs:
         self.net: List[PacedSink] = []
         try:
             for spec in args.publish:
-                self.net.append(make_sink(spec, fps=FPS, pace=pace))
+                self.net.append(make_sink(spec, fps=FPS, pace=pace, report=report))
         except BaseException:
             for sink in self.net:
                 sink.abort()

@@ -3,17 +3,24 @@ a consumer that is not there costing only a counter."""
 from __future__ import annotations
 
 import json
+import re
 import socket
+import subprocess
+import sys
 import time
+from pathlib import Path
 from typing import List
 
 import numpy as np
 import pytest
 
+from firmware_bridge.synthetic import make_clip
 from s2m_embedded import osc
 from s2m_embedded.errors import S2MError
 from s2m_embedded.netsinks import contact_bits, make_sink, parse_publish
+from s2m_embedded.random_bundle import model_config, random_bundle
 from s2m_embedded.sequence import Motion
+from s2m_embedded.session_file import SessionRecorder
 
 F = 40
 
@@ -108,6 +115,97 @@ def test_a_consumer_that_is_not_there_costs_a_counter() -> None:
     sink.write(poses(5, 5), np.arange(5) / 30.0, np.zeros(5, np.uint32), np.zeros((5, 50), np.float32))
     sink.close()
     assert sink.sent + sink.lost == 10
+
+
+def free_udp_port() -> int:
+    """A localhost UDP port nobody listens on (bound, then let go)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_an_unreachable_consumer_is_backed_off_and_found_again_when_it_listens() -> None:
+    port = free_udp_port()
+    said: List[str] = []
+    down = make_sink(f"udp://127.0.0.1:{port}", pace=1.0, report=said.append, backoff=(0.05, 0.4))
+    rx_ok = listener()
+    ok = make_sink(f"osc://127.0.0.1:{rx_ok.getsockname()[1]}", pace=1.0, report=said.append)
+    n = 60  # 2 s of poses at 30 Hz per window, handed over at once as a session does
+
+    def window(k: int) -> None:
+        t0 = time.monotonic()
+        for sink in (down, ok):
+            sink.write(poses(n, start=k * n), (k * n + np.arange(n)) / 30.0, np.zeros(n, np.uint32),
+                       np.zeros((n, 50), np.float32))
+        assert time.monotonic() - t0 < 0.2  # write() only queues: the session never waits for the network
+
+    t0 = time.monotonic()
+    window(0)
+    # the other sink is not held up: its poses come at the pace, one a frame
+    first = receive(rx_ok, 4 * 55)
+    took = time.monotonic() - t0
+    assert 1.5 < took < 3.0, took
+    assert osc.parse(first[-4])[1][0] == 54
+    assert down.down_since is not None and "UNREACHABLE" in down.status()
+    assert [line for line in said if "unreachable" in line] == said and len(said) == 1, said  # one line, no flood
+    assert "ECONNREFUSED" in said[0] and f"127.0.0.1:{port}" in said[0]
+    # the wait between tries grows, bounded
+    gaps = np.diff(down.tries)
+    assert len(gaps) >= 4 and gaps[-1] > 0.35 and gaps.max() < 0.4 + 0.3, gaps
+    assert np.all(np.diff(gaps) > -0.1), gaps
+    # the consumer starts listening: the sink finds it within the longest wait
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", port))
+    rx.settimeout(2.0)
+    window(1)
+    t_listen = time.monotonic()
+    got = [json.loads(rx.recv(65536))]
+    assert time.monotonic() - t_listen < 0.4 + 0.3
+    while len(got) < 10:
+        got.append(json.loads(rx.recv(65536)))
+    seqs = [g["seq"] for g in got]
+    assert seqs == list(range(seqs[0], seqs[0] + 10)) and seqs[0] >= 55  # the live stream, nothing sent late
+    time.sleep(0.1)
+    assert down.down_since is None and "UNREACHABLE" not in down.status()
+    assert len(said) == 2 and "sending again after" in said[1] and "poses lost meanwhile" in said[1], said
+    receive(rx_ok, 4 * (2 * n - 55))
+    for sink in (down, ok):
+        sink.close()
+    rx.close()
+    assert ok.sent == 2 * n and ok.lost == 0 and not ok.errors
+    assert down.sent + down.lost == 2 * n and down.sent >= 10 and down.lost > 30
+    assert down.summary().endswith("; unreachable 1 time")
+
+
+def test_replay_publishing_to_nobody_goes_on_with_one_warning(tmp_path: Path) -> None:
+    config = model_config(hidden_dim=16, num_layers=1, transformer_n_heads=2, transformer_d_ff=24, input_T=20,
+                          diffusion_T=2)
+    bundle = random_bundle(tmp_path / "m.s2m.npz", config, seed=0, scale=0.1, random_normalizer=True)
+    session = tmp_path / "walk.txt"
+    recorder = SessionRecorder(session, {"Port": "synthetic"})
+    for sample in make_clip(segments=[("stand", 1.5), ("walk", 3.0)], seed=0).samples():
+        recorder.add(sample)
+    recorder.close()
+    port = free_udp_port()
+    rx = listener()
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)  # read after the replay: hold all its poses
+    out = tmp_path / "walk.npz"
+    done = subprocess.run([sys.executable, "-m", "s2m_embedded.cli", "replay", str(session), "--model", str(bundle),
+                           "--steps", "1", "--quiet", "--pace", "4", "--publish", f"udp://127.0.0.1:{port}",
+                           "--publish", f"udp://127.0.0.1:{rx.getsockname()[1]}", "-o", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    with np.load(out) as npz:
+        frames = len(npz["global_joints"])
+    assert frames == 135  # 4.5 s at 30 Hz, all written
+    warnings = [line for line in done.stderr.splitlines() if "unreachable (" in line]
+    assert len(warnings) == 1 and f"udp://127.0.0.1:{port}" in warnings[0], done.stderr
+    sent, lost = map(int, re.search(rf"127.0.0.1:{port}: sent (\d+) poses, lost (\d+)", done.stderr).groups())
+    assert sent + lost == frames and 1 <= sent <= 4, done.stderr  # the first, and a try every 0.25 s or more
+    assert "unreachable 1 time, still at the end" in done.stderr
+    assert f"udp://127.0.0.1:{rx.getsockname()[1]}: sent {frames} poses, lost 0" in done.stderr, done.stderr
+    assert len(receive(rx, frames)) == frames
+    rx.close()
 
 
 def test_a_full_queue_drops_the_oldest_and_counts_them() -> None:
