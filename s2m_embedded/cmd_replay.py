@@ -47,7 +47,7 @@ from .metrics import format_metrics
 from .model import load_model
 from .replay import check_input, replay_input
 from .ring import PoseWriter
-from .sequence import FPS, plan_windows
+from .sequence import FPS, segment_starts, segment_windows
 from .sinks import PoseSink, RingSink
 
 
@@ -184,7 +184,8 @@ def _run(args: argparse.Namespace, signals: _Signals) -> int:
     def on_window(done: int) -> None:
         nonlocal progress
         if progress is None:
-            progress = Progress(len(plan_windows(len(data.frames), model.window, args.hop)), err, "s2m replay",
+            windows = segment_windows(len(data.frames), model.window, args.hop, segment_starts(data.frames.flags))
+            progress = Progress(windows, err, "s2m replay",
                                 enabled=not args.quiet and args.view is None)
         progress.update(done)
 

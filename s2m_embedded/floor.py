@@ -20,6 +20,10 @@ model) then straddles the floor instead of floating above its lowest frame. It i
 first window is reconstructed, so a live session and `s2m replay` of its recording place it
 identically; vertical drift of the model's root later in a long session is kept (as real vertical
 motion, stairs or jumps, is): the demo model drifts by a few cm over tens of seconds.
+
+After a clock gap (a new segment, sequence.py) the model starts afresh from its origin: the floor
+is found again from the segment's first window, and the segment is moved on the floor so that its
+root starts where the last pose before the gap stood (where the wearer went meanwhile is unknown).
 """
 from __future__ import annotations
 
@@ -45,7 +49,15 @@ class FloorPlacement:
     """Moves a session's poses into the output frame; `place` each part in order (module docstring)."""
 
     def __init__(self) -> None:
-        self.offset: Optional[float] = None  # metres added to every y, fixed by the first window
+        self.offset: Optional[float] = None  # metres added to every y, fixed by the segment's first window
+        self.shift = np.zeros(2, F32)  # metres added to x, z: where the current segment starts
+        self._last_xz = np.zeros(2, F32)  # the root of the last pose placed
+
+    def new_segment(self) -> None:
+        """The next part starts a segment (after a clock gap): a floor of its own, its root moved to
+        where the last pose placed stood."""
+        self.offset = None
+        self.shift = self._last_xz.copy()
 
     def place(self, part: Motion) -> Motion:
         """`part` lifted onto the floor (a new Motion; the model's own arrays are left as they are)."""
@@ -53,6 +65,8 @@ class FloorPlacement:
             return part
         if self.offset is None:
             self.offset = -float(np.median(sole_heights(part.global_joints)))
-        lift = np.array([0.0, self.offset, 0.0], F32)
+        move = np.array([self.shift[0], self.offset, self.shift[1]], F32)
+        placed = replace(part, global_joints=part.global_joints + move, root=part.root + move, info=dict(part.info))
+        self._last_xz = placed.root[-1, [0, 2]].astype(F32)
         # every other field (contact state, foot locks, ...) as it was
-        return replace(part, global_joints=part.global_joints + lift, root=part.root + lift, info=dict(part.info))
+        return placed

@@ -9,8 +9,9 @@ budgets), `StepGovernor` says to lower the sampler steps for the next windows to
 the budget (never below its minimum; never raised again in the session). `AdaptiveReconstructor`
 then starts a new Reconstructor with the fewer steps: it is first run on the last W frames
 already published (its output there is discarded, only its root is aligned to the published
-one), so the inpainting chain restarts one window back. At the minimum steps the governor only
-reports that the latency grows; no frame is ever skipped.
+one), so the inpainting chain restarts one window back (never before the current segment's first
+frame: after a clock gap, `new_segment`, nothing reaches back across it). At the minimum steps
+the governor only reports that the latency grows; no frame is ever skipped.
 
 A latency target (`s2m run --latency SECONDS`, the mean frame-to-pose latency of status.py): a
 frame waits on average (h - 1) / 2 frames for its window, then the window's computation, so
@@ -58,6 +59,7 @@ class AdaptiveReconstructor:
         self._last_root = np.zeros(3, F32)
         self._history = np.empty((0, 50), F32)  # frames the next reconstructor may need, from _history_start
         self._history_start = 0
+        self._segment = 0  # session frame where the current segment began
         self.received = 0
         self.emitted = 0
         self.changes: List[Tuple[int, int, int]] = []  # (session frame, old steps, new steps)
@@ -74,10 +76,25 @@ class AdaptiveReconstructor:
     def hop(self) -> int:
         return self._rec.hop
 
+    @property
+    def segment_start(self) -> int:
+        """Session frame where the current segment began (0, or the first frame after a clock gap)."""
+        return self._segment
+
     def frames_needed(self) -> int:
         """Frames still to push before the next window runs."""
-        next_end = self.window if self.emitted == 0 else self.emitted + self.hop
-        return max(1, next_end - self.received)
+        return self._rec.frames_needed()
+
+    def new_segment(self) -> Motion:
+        """A clock gap before the next frame: the segment so far is finished (its poses returned)
+        and the next starts afresh (sequence.py, "Segments")."""
+        m = self._adopt(self._rec.new_segment())
+        self._segment = self.received
+        self._offset = np.zeros(3, F32)  # the new segment's root starts at the origin, as a clip's does
+        self._last_root = np.zeros(3, F32)
+        self._history = self._history[self._segment - self._history_start:]
+        self._history_start = self._segment
+        return m
 
     def push(self, frames: np.ndarray) -> Motion:
         frames = np.asarray(frames, F32).reshape(-1, 50)
@@ -95,14 +112,14 @@ class AdaptiveReconstructor:
         self._rec = Reconstructor(self.model, steps=steps, **self._options)
         W = self.window
         E = self.emitted
-        self._base = max(0, E - W)
+        self._base = max(self._segment, E - W)
         self._skip_until = E
         self.changes.append((E, old, self.steps))
         frames = self._history[self._base - self._history_start:]
         self._history = self._history[: self._base - self._history_start]  # push() appends them again
         self.received = self._base
         parts = []
-        first = min(len(frames), W if E else len(frames))
+        first = min(len(frames), W if E > self._segment else len(frames))
         parts.append(self.push(frames[:first]))  # the priming window (all published already)
         for lo in range(first, len(frames), self.hop):
             parts.append(self.push(frames[lo: lo + self.hop]))
@@ -121,7 +138,7 @@ class AdaptiveReconstructor:
         if len(m):
             self.emitted = start + len(m)
             self._last_root = m.root[-1].copy()
-        keep_from = max(self._history_start, self.emitted - self.window)
+        keep_from = max(self._history_start, self._segment, self.emitted - self.window)
         self._history = self._history[keep_from - self._history_start:]
         self._history_start = keep_from
         return m

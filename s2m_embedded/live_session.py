@@ -20,6 +20,7 @@ from typing import Any, Deque, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from firmware_bridge.frames import FramePipeline, ModelFrame
+from firmware_bridge.resample import FLAG_INPUT_GAP
 from firmware_bridge.samples import Sample
 from firmware_bridge.sources import SampleSource
 
@@ -143,6 +144,17 @@ class Publisher:
             return
         if motion.start != self.published:
             raise S2MError(f"internal: poses start at frame {motion.start}, expected {self.published}")
+        # A frame after a clock gap starts a new segment: the contact stage and the floor start
+        # afresh there, as at the session start (sequence.py, "Segments").
+        cuts = [k for k in range(1, n) if self.pending[k][0].flags & FLAG_INPUT_GAP]
+        if cuts:
+            for a, b in zip([0, *cuts], [*cuts, n]):
+                self.publish(motion.frames(a, b))
+            return
+        if self.pending[0][0].flags & FLAG_INPUT_GAP:
+            if self.stage is not None:
+                self.stage = ContactStage()
+            self.floor.new_segment()
         taken = [self.pending.popleft() for _ in range(n)]
         flags = np.array([f.flags for f, _ in taken], np.uint32)
         for k in range(n):
@@ -227,7 +239,11 @@ def run_session(recon: AdaptiveReconstructor, governor: StepGovernor, frames: qu
                     counters.unreconstructed += 1
                 if not backlog:
                     break
+            if backlog[0][0].flags & FLAG_INPUT_GAP and recon.received > recon.segment_start:
+                # a clock gap: the segment before it ends here (its last window), the next starts afresh
+                publisher.publish(recon.new_segment())
             n = min(len(backlog), recon.frames_needed())
+            n = next((k for k in range(1, n) if backlog[k][0].flags & FLAG_INPUT_GAP), n)  # one segment a push
             chunk = [backlog.popleft() for _ in range(n)]
             publisher.pending.extend(chunk)
             t0 = time.monotonic()

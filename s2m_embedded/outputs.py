@@ -27,7 +27,8 @@ bit 2 the first pose after `s2m run` changed the number of sampler steps (a seam
 stage (contact.py, on by default in replay, run and demo): bits 3-6 the insoles' contact state, left
 heel, left toe, right heel, right toe loaded; bits 7 and 8 the left and right foot locked by the stage
 (lock weight at least one half). Bit 9 the first pose after a clock gap (no insole sample for longer
-than --max-gap: the time between has no poses, `t` jumps; firmware_bridge.resample).
+than --max-gap: the time between has no poses, `t` jumps; firmware_bridge.resample; reconstruction
+starts afresh there, sequence.py "Segments").
 
 Contact state, when the stage ran: the `.npz` has `contact` [F, 4] uint8 (L heel, L toe, R heel, R toe
 loaded, 0/1) and `foot_lock` [F, 2] float32 (the stage's lock weight, L and R, 0..1); each `.jsonl`

@@ -29,18 +29,21 @@ from .insole_gait import insoles_distance, root_path_m
 from .metrics import compute_metrics
 from .model import Model
 from .outputs import SkeletonArg, event_records
-from .sequence import FPS, Motion, Reconstructor
+from .sequence import FPS, Motion, Reconstructor, segment_starts
 from .sinks import ClipFiles, PoseSink, abort_all
 
 
 def reconstruct_windows(model: Model, insole: np.ndarray, *, steps: Optional[int], sampler: str, w: float,
                         seed: int, vertical_th: bool,
                         on_poses: Callable[[Motion, int], None], contact: bool = False,
-                        raw_parts: Optional[List[Motion]] = None, hop: Optional[int] = None) -> Motion:
+                        raw_parts: Optional[List[Motion]] = None, hop: Optional[int] = None,
+                        segments: Sequence[int] = ()) -> Motion:
     """Reconstruct the whole sequence window by window; on_poses(new poses, windows done) after each.
 
     With `contact`, each window's poses go through the causal contact stage first (as `s2m run`
-    does live); the network's own poses are appended to `raw_parts` when it is given."""
+    does live); the network's own poses are appended to `raw_parts` when it is given. `segments`:
+    the frames after a clock gap (sequence.segment_starts), where reconstruction and the contact
+    stage start afresh (sequence.py, "Segments"); no part given to on_poses spans one."""
     W = model.window
     rec = Reconstructor(model, steps=steps, sampler=sampler, w=w, seed=seed, vertical_th=vertical_th, hop=hop)
     stage = ContactStage() if contact else None
@@ -59,14 +62,19 @@ def reconstruct_windows(model: Model, insole: np.ndarray, *, steps: Optional[int
         parts.append(part)
         on_poses(part, windows)
 
-    # The first window needs W frames, each later one `hop` more: feed exactly that much per push.
-    edges = list(range(W, len(insole), rec.hop))
-    start = 0
-    for end in edges:
-        emit(rec.push(insole[start:end]))
-        start = end
-    if len(insole) > start:
-        emit(rec.push(insole[start:]))
+    # A segment's first window needs W frames, each later one `hop` more: feed exactly that much per push.
+    bounds = [0, *sorted(k for k in set(segments) if 0 < k < len(insole)), len(insole)]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if a > 0:
+            emit(rec.new_segment())
+            if contact:
+                stage = ContactStage()
+        start = a
+        for end in range(a + W, b, rec.hop):
+            emit(rec.push(insole[start:end]))
+            start = end
+        if b > start:
+            emit(rec.push(insole[start:b]))
     emit(rec.flush())
     motion = Motion.concat(parts)
     motion.info = {"frames": len(motion), "windows": windows, "steps": rec.steps, "sampler": sampler, "w": w,
@@ -127,9 +135,15 @@ def replay_input(model: Model, model_file: Path, data: ReplayInput, sampling: ar
     files = ClipFiles(list(outputs), config={}, skeleton=skeleton, events=events)
     every: List[PoseSink] = [*sinks, files]
     floor = FloorPlacement()  # every output in the world frame of floor.py
+    segments = segment_starts(frames.flags)
+    starts = set(segments)
+    placed_parts: List[Motion] = []
 
     def on_poses(part: Motion, done: int) -> None:
+        if part.start in starts:
+            floor.new_segment()
         placed = floor.place(part)
+        placed_parts.append(placed)
         span = slice(part.start, part.start + len(part))
         for sink in every:
             sink.write(placed, frames.t_s[span], frames.flags[span], frames.features[span])
@@ -142,7 +156,8 @@ def replay_input(model: Model, model_file: Path, data: ReplayInput, sampling: ar
     try:
         motion = reconstruct_windows(model, frames.features, steps=sampling.steps, sampler=sampling.sampler,
                                      w=sampling.w, seed=sampling.seed, vertical_th=bool(sampling.vertical_th),
-                                     on_poses=on_poses, contact=contact, raw_parts=raw_parts, hop=sampling.hop)
+                                     on_poses=on_poses, contact=contact, raw_parts=raw_parts, hop=sampling.hop,
+                                     segments=segments)
         for sink in sinks:
             sink.close()
     except BaseException:
@@ -150,7 +165,8 @@ def replay_input(model: Model, model_file: Path, data: ReplayInput, sampling: ar
         raise
     reconstruct_s = time.monotonic() - t0
     info = dict(motion.info)
-    motion = floor.place(motion)  # the offset the first window fixed
+    motion = Motion.concat(placed_parts)  # as the sinks got them: each segment on its own floor
+    motion.info = dict(info)
     raw = Motion.concat(raw_parts)
     metrics = compute_metrics(motion.global_joints, data.truth, FPS) if data.truth is not None else None
     raw_metrics = compute_metrics(raw.global_joints, data.truth, FPS) if data.truth is not None and contact \

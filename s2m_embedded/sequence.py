@@ -17,6 +17,16 @@ Offline, all windows advance together: at level t, window i's inpainted part is 
 x_t, whatever the hop, so B windows are one batched network call per step (chunks of `batch`
 windows bound the memory; the previous chunk's last window carries its trajectory to the next).
 `Reconstructor` runs the same windows one at a time as frames arrive.
+
+Segments. A clock gap in the input (no insole sample for longer than --max-gap: the frames skip
+the time between, the first after it flagged FLAG_INPUT_GAP) ends a segment, and reconstruction
+starts afresh after it, exactly as at the start of a clip: `Reconstructor.new_segment()` finishes
+the segment before (its clip-end window) and the next window is a first window again (nothing
+inpainted from before the gap, window numbers and so the seeded noise start again at 0, the root
+again at the origin). A segment therefore gets the same poses as the same frames reconstructed
+alone. A segment shorter than a window (W frames) is reconstructed as one window whose missing
+frames hold its last frame (its own poses only are kept): the only case where frames are made up,
+and those are never output. `segment_starts` finds the segments in a frame table's flags.
 """
 from __future__ import annotations
 
@@ -115,6 +125,20 @@ class WindowPlan:
     @property
     def emit_from(self) -> int:
         return self.overlap
+
+
+def segment_starts(flags: np.ndarray) -> List[int]:
+    """The frames after a clock gap (flag FLAG_INPUT_GAP, bit 9 of the pose flags), each the first of
+    a new segment (frame 0 is not listed)."""
+    from firmware_bridge.resample import FLAG_INPUT_GAP
+
+    return [int(k) for k in np.nonzero(np.asarray(flags, np.uint32) & FLAG_INPUT_GAP)[0] if k > 0]
+
+
+def segment_windows(F: int, W: int, hop: Optional[int], starts: Sequence[int] = ()) -> int:
+    """How many windows reconstruct F frames cut into segments at `starts` (a short segment is one)."""
+    edges = [0, *sorted(k for k in set(starts) if 0 < k < F), F]
+    return sum(len(plan_windows(b - a, W, hop)) if b - a >= W else 1 for a, b in zip(edges[:-1], edges[1:]))
 
 
 def check_hop(hop: Optional[int], W: int) -> int:
@@ -381,7 +405,9 @@ class Reconstructor:
         self._buf_start = 0  # session frame index of _buf[0]
         self._received = 0
         self._emitted = 0
-        self._windows = 0
+        self._windows = 0  # in the session
+        self._segment = 0  # session frame of the current segment's first frame
+        self._segment_windows = 0  # windows run in the current segment: the next one's index
         self._carry: Optional[Trajectory] = None
         self._root = np.zeros(3, F32)
         self._closed = False
@@ -389,6 +415,38 @@ class Reconstructor:
     @property
     def steps(self) -> int:
         return self._core.steps
+
+    @property
+    def segment_start(self) -> int:
+        """Session frame where the current segment began."""
+        return self._segment
+
+    def frames_needed(self) -> int:
+        """Frames still to push before the next window runs (at least 1)."""
+        W = self.model.window
+        start = self._segment if self._segment_windows == 0 else self._emitted + self.hop - W
+        return max(1, start + W - self._received)
+
+    def new_segment(self) -> Motion:
+        """A clock gap: finish the current segment (its clip-end window, or one padded window when it
+        is shorter than W) and start the next afresh, as at the start of a clip (module docstring).
+        Returns the poses that finished the segment."""
+        if self._closed:
+            raise S2MError("new_segment after flush: start a new Reconstructor for a new session")
+        if self._received == self._segment:
+            return self._join([])
+        out = self._join([self._finish()])
+        self._segment = self._received
+        self._segment_windows = 0
+        self._carry = None
+        self._root = np.zeros(3, F32)
+        if self._contact is not None:
+            from .contact import ContactStage
+
+            self._contact = ContactStage()
+        self._buf = self._buf[self._segment - self._buf_start:]
+        self._buf_start = self._segment
+        return out
 
     def push(self, frames: np.ndarray) -> Motion:
         """Add raw insole frames [n, 50]; returns the pose frames finished by them (maybe none)."""
@@ -400,11 +458,12 @@ class Reconstructor:
         W, hop = self.model.window, self.hop
         out = []
         while True:
-            start = 0 if self._windows == 0 else self._emitted + hop - W
+            first = self._segment_windows == 0
+            start = self._segment if first else self._emitted + hop - W
             if self._received < start + W:
                 break
-            overlap = 0 if self._windows == 0 else W - hop
-            out.append(self._run(WindowPlan(self._windows, start, overlap)))
+            overlap = 0 if first else W - hop
+            out.append(self._run(WindowPlan(self._segment_windows, start, overlap)))
         return self._join(out)
 
     def flush(self) -> Motion:
@@ -413,36 +472,52 @@ class Reconstructor:
         W = self.model.window
         if self._received < W:
             raise S2MError(f"session ended after {self._received} frames; at least {W} are needed for one window")
+        return self._join([self._finish()])
+
+    def _finish(self) -> Motion:
+        """The current segment's last poses: its clip-end window, or one window padded with the
+        segment's last frame when the segment is shorter than W (only its own frames are kept)."""
+        W = self.model.window
         r = self._received - self._emitted
         if r == 0:
             return self._join([])
-        return self._join([self._run(WindowPlan(self._windows, self._received - W, W - r))])
+        n = self._received - self._segment
+        if n >= W:
+            return self._run(WindowPlan(self._segment_windows, self._received - W, W - r))
+        own = self._buf[self._segment - self._buf_start:]
+        padded = np.concatenate([own, np.repeat(own[-1:], W - n, axis=0)])
+        return self._run(WindowPlan(0, self._segment, 0), raw=padded, keep=n)
 
-    def _run(self, plan: WindowPlan) -> Motion:
+    def _run(self, plan: WindowPlan, raw: Optional[np.ndarray] = None, keep: Optional[int] = None) -> Motion:
         W = self.model.window
-        lo = plan.start - self._buf_start
-        raw = self._buf[lo: lo + W]
+        if raw is None:
+            lo = plan.start - self._buf_start
+            raw = self._buf[lo: lo + W]
         c = self.model.normalizer.normalize_insole(raw)[None]
         x0, self._carry = self._core.run([plan], c, self._carry)
         disp = self.model.displacement(c)
         if isinstance(self._core.noise, SeededNoise):
             self._core.noise.forget(plan.index)
-        m = _to_motion(self.model, disp[0, plan.emit_from:], x0[0, plan.emit_from:], self._root,
+        end = W if keep is None else plan.emit_from + keep
+        m = _to_motion(self.model, disp[0, plan.emit_from:end], x0[0, plan.emit_from:end], self._root,
                        self._emitted, self.vertical_th)
-        check_window_output(m, plan.index)
+        check_window_output(m, self._windows)
         self._root = m.root[-1].copy()
         if self._contact is not None:
             lo = self._emitted - self._buf_start
             m = self._contact.process(m, self._buf[lo: lo + len(m)])
         self._emitted += len(m)
         self._windows += 1
-        # keep only what the next window can need: the last W frames before the next start
-        keep_from = max(0, self._emitted - W)
+        self._segment_windows += 1
+        # keep only what the next window can need: the last W frames before the next start (of
+        # this segment: the frames of the one before are never needed again)
+        keep_from = max(self._segment, self._emitted - W)
         self._buf = self._buf[keep_from - self._buf_start:]
         self._buf_start = keep_from
         return m
 
     def _join(self, parts: List[Motion]) -> Motion:
+        parts = [p for p in parts if len(p)]
         if parts:
             return Motion.concat(parts)
         e = np.empty

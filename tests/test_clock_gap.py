@@ -265,3 +265,141 @@ def test_simulate_keeps_every_sample_after_a_clock_jump(tmp_path: Path, jump_s: 
         assert gaps == [("L", "drop", ticks), ("R", "drop", ticks)]
     else:
         assert gaps == [("L", "jump", 0), ("R", "jump", 0)]
+
+
+# ---- reconstruction restarts at a gap ------------------------------------------------------------
+
+def _frames(model, n: int, seed: int = 0) -> np.ndarray:
+    norm = model.normalizer
+    rng = np.random.default_rng(seed)
+    return (norm.insoles_mean + norm.insoles_std * rng.standard_normal((n, 50))).astype(np.float32)
+
+
+def _alone(model, frames: np.ndarray, contact: bool):
+    from s2m_embedded.sequence import Motion, Reconstructor
+
+    rec = Reconstructor(model, steps=4, contact=contact)
+    return Motion.concat([rec.push(frames), rec.flush()])
+
+
+@pytest.mark.parametrize("cut", [57, 10, 120])  # a long segment each side; a first / a last one shorter than W
+@pytest.mark.parametrize("contact", [False, True])
+def test_a_segment_gets_the_poses_it_gets_alone(tiny: Path, cut: int, contact: bool) -> None:
+    from s2m_embedded import load_model
+    from s2m_embedded.live import AdaptiveReconstructor
+    from s2m_embedded.sequence import Motion, Reconstructor
+
+    model = load_model(tiny, threads=1)
+    W, F = model.window, 130
+    x = _frames(model, F)
+    rec = Reconstructor(model, steps=4, contact=contact)
+    k = min(13, cut)
+    parts = [rec.push(x[:k]), rec.push(x[k:cut]), rec.new_segment(), rec.push(x[cut:]), rec.flush()]
+    got = Motion.concat(parts)
+    assert len(got) == F and got.start == 0
+    for a, b in ((0, cut), (cut, F)):
+        if b - a >= W:  # each long segment: the poses of its frames reconstructed on their own, bit for bit
+            alone = _alone(model, x[a:b], contact)
+            assert np.array_equal(got.global_joints[a:b], alone.global_joints), (a, b)
+            assert np.array_equal(got.poses_normalized[a:b], alone.poses_normalized), (a, b)
+        else:  # a short one: one window of its own frames (its last held), nothing from the other side
+            padded = np.concatenate([x[a:b], np.repeat(x[b - 1:b], W - (b - a), axis=0)])
+            alone = _alone(model, padded, contact)
+            assert np.array_equal(got.poses_normalized[a:b], alone.poses_normalized[: b - a]), (a, b)
+    # the live form, fed in small pieces, is the same
+    live = AdaptiveReconstructor(model, steps=4, sampler="ddpm", w=1.0, seed=0, vertical_th=False)
+    pieces = [live.push(x[k:min(k + 7, cut)]) for k in range(0, cut, 7)]
+    pieces.append(live.new_segment())
+    pieces += [live.push(x[k:k + 7]) for k in range(cut, F, 7)]
+    pieces.append(live.flush())
+    if not contact:
+        assert np.array_equal(Motion.concat([p for p in pieces if len(p)]).global_joints, got.global_joints)
+
+
+def test_lowering_the_steps_after_a_gap_reaches_back_no_further_than_it(tiny: Path) -> None:
+    from s2m_embedded import load_model
+    from s2m_embedded.live import AdaptiveReconstructor
+    from s2m_embedded.sequence import Motion
+
+    model = load_model(tiny, threads=1)
+    x = _frames(model, 130, seed=1)
+    live = AdaptiveReconstructor(model, steps=4, sampler="ddpm", w=1.0, seed=0, vertical_th=False)
+    parts = [live.push(x[:60]), live.new_segment(), live.push(x[60:85])]
+    emitted = live.emitted
+    assert emitted == 80  # the segment's first window: 60..79
+    parts.append(live.set_steps(3))
+    parts += [live.push(x[85:]), live.flush()]
+    got = Motion.concat([p for p in parts if len(p)])
+    assert len(got) == 130 and live.changes == [(80, 4, 3)]
+    alone = AdaptiveReconstructor(model, steps=4, sampler="ddpm", w=1.0, seed=0, vertical_th=False)
+    ref = Motion.concat([p for p in (alone.push(x[60:85]), alone.set_steps(3), alone.push(x[85:]), alone.flush())
+                         if len(p)])
+    assert np.array_equal(got.poses_normalized[60:], ref.poses_normalized)
+
+
+def _poses(path: Path) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    with np.load(path) as npz:
+        return npz["global_joints"], npz["root"], npz["insole"], npz["flags"]
+
+
+def _replay_alone(tiny: Path, tmp_path: Path, insole: np.ndarray, name: str) -> Tuple[np.ndarray, np.ndarray]:
+    src = tmp_path / f"{name}.npz"
+    np.savez(src, insole=insole)
+    out = tmp_path / f"{name}-poses.npz"
+    proc = subprocess.run([*CLI, "replay", str(src), "--model", str(tiny), "--steps", "4", "-o", str(out),
+                           "--threads", "1", "--quiet"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    joints, root, _, _ = _poses(out)
+    return joints, root
+
+
+def check_segments_alone(tiny: Path, tmp_path: Path, out: Path) -> None:
+    """Both segments of `out` (a 4 s clip, a clock gap, 4 s more) are what `s2m replay` makes of
+    their model frames alone: the same poses, the second moved on the floor to start where the
+    first ended."""
+    joints, root, insole, flags = _poses(out)
+    cut = FRAMES // 2
+    assert np.nonzero(flags & FLAG_INPUT_GAP)[0].tolist() == [cut]
+    first, _ = _replay_alone(tiny, tmp_path, insole[:cut], "first")
+    assert np.array_equal(joints[:cut], first)
+    second, second_root = _replay_alone(tiny, tmp_path, insole[cut:], "second")
+    shift = joints[cut:] - second
+    assert np.abs(shift - shift[0]).max() < 1e-5 and abs(float(shift[0, 0, 1])) < 1e-6  # the same floor
+    assert np.allclose(root[cut, [0, 2]] - second_root[0, [0, 2]], root[cut - 1, [0, 2]], atol=1e-5)
+
+
+def test_replay_restarts_the_windows_at_a_clock_gap(tiny: Path, tmp_path: Path) -> None:
+    path = session_file(tmp_path / "jump.txt", clip_samples(1000.0))
+    out = tmp_path / "poses.npz"
+    proc = subprocess.run([*CLI, "replay", str(path), "--model", str(tiny), "--steps", "4", "-o", str(out),
+                           "--threads", "1", "--quiet"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    check_segments_alone(tiny, tmp_path, out)
+
+
+def test_live_run_restarts_the_windows_at_a_clock_gap(tiny: Path, tmp_path: Path) -> None:
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    stop = threading.Event()
+    feeder = threading.Thread(target=feed_pty, args=(master, clip_samples(1000.0), stop), daemon=True)
+    out = tmp_path / "live.npz"
+
+    def started(line: str) -> None:
+        if "Ctrl-C to stop" in line:
+            feeder.start()
+
+    try:
+        rc, err, _, _ = measured([*CLI, "run", "--model", str(tiny), "--port", os.ttyname(slave), "-o", str(out),
+                                  "--idle-exit", "2", "--threads", "1", "--steps", "4", "--min-steps", "4"],
+                                 on_line=started)
+    finally:
+        stop.set()
+        if feeder.is_alive():
+            feeder.join(5)
+        os.close(master)
+        os.close(slave)
+    assert rc == 0, err
+    check_segments_alone(tiny, tmp_path, out)
