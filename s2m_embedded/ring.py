@@ -24,9 +24,10 @@ import stat
 import sys
 import threading
 import time
+import weakref
 import zlib
 from multiprocessing import resource_tracker, shared_memory
-from typing import Iterator, List, NamedTuple, Optional, Tuple, Union
+from typing import Callable, Iterator, List, NamedTuple, Optional, Tuple, Union
 
 import numpy as np
 
@@ -294,24 +295,26 @@ class PoseWriter:
         self._initialize()
         self._beating = threading.Event()
         self._beat_lock = threading.Lock()  # the mapping is not closed under a beat
-        self._beater = threading.Thread(target=self._heartbeat, name=f"ring-{self.name}-heartbeat", daemon=True)
+        # the thread holds the writer weakly: a writer dropped without close() is not kept alive by it
+        self._beater = threading.Thread(target=_heartbeat, args=(weakref.ref(self), self._beating),
+                                        name=f"ring-{self.name}-heartbeat", daemon=True)
         self._beater.start()
 
-    def _heartbeat(self) -> None:
-        """Add 1 to the header's heartbeat every HEARTBEAT_S until close (the writer's sign of life
-        between records); skipped while the segment is cut short (the next write restores it)."""
-        while not self._beating.wait(HEARTBEAT_S):
-            with self._beat_lock:
-                if self._v is None or self._shm is None:
-                    return
-                fd = getattr(self._shm, "_fd", -1)
-                try:
-                    if fd >= 0 and os.fstat(fd).st_size < HEADER_SIZE + self.capacity * RECORD_SIZE:
-                        continue  # a store into a page past the file's end would be SIGBUS
-                except OSError:
-                    return
-                h = self._v.header
-                h["heartbeat"] = (int(h["heartbeat"]) + 1) & 0xFFFF_FFFF
+    def _beat(self) -> bool:
+        """One heartbeat (False once closed); skipped while the segment is cut short (the next
+        write restores it): a store into a page past the file's end would be SIGBUS."""
+        with self._beat_lock:
+            if self._v is None or self._shm is None:
+                return False
+            fd = getattr(self._shm, "_fd", -1)
+            try:
+                if fd >= 0 and os.fstat(fd).st_size < HEADER_SIZE + self.capacity * RECORD_SIZE:
+                    return True
+            except OSError:
+                return False
+            h = self._v.header
+            h["heartbeat"] = (int(h["heartbeat"]) + 1) & 0xFFFF_FFFF
+            return True
 
     def _initialize(self) -> None:
         v = self._views()
@@ -478,6 +481,16 @@ class PoseWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _heartbeat(writer: Callable[[], Optional[PoseWriter]], stop: threading.Event) -> None:
+    """Add 1 to the header's heartbeat every HEARTBEAT_S until the writer closes (the writer's sign
+    of life between records, RING_FORMAT.md)."""
+    while not stop.wait(HEARTBEAT_S):
+        w = writer()
+        if w is None or not w._beat():
+            return
+        del w
 
 
 def _create(name: str, size: int) -> shared_memory.SharedMemory:

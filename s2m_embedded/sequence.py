@@ -289,10 +289,12 @@ def _check_insole(insole_raw: np.ndarray, where: str = "insole") -> np.ndarray:
 def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = None, sampler: str = "ddpm",
                 w: float = 1.0, seed: int = 0, noise: Optional[NoiseSource] = None,
                 vertical_th: bool = False, batch: Optional[int] = None, contact: bool = False,
-                hop: Optional[int] = None) -> Motion:
+                hop: Optional[int] = None, segments: Sequence[int] = ()) -> Motion:
     """Reconstruct a whole recorded sequence: insole_raw [F, 50] dataset units -> exactly F poses.
 
-    Windows `hop` frames apart (default W/2, the authors'; module docstring).
+    Windows `hop` frames apart (default W/2, the authors'; module docstring). `segments`: the frames
+    after a clock gap (`segment_starts`); each segment is reconstructed alone (module docstring,
+    "Segments"), its root from the origin.
 
     The network's own output unless `contact` is set: then the contact stage (contact.py) plants the
     feet the insoles say are down, with reference forces from the whole clip.
@@ -310,6 +312,19 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
     W = model.window
     hop = check_hop(hop, W)
     plans = plan_windows(len(raw), W, hop)
+    starts = sorted(k for k in set(int(k) for k in segments) if 0 < k < len(raw))
+    if starts:
+        bounds = [0, *starts, len(raw)]
+        parts, windows = [], 0
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            own = raw[a:b] if b - a >= W else np.concatenate([raw[a:b], np.repeat(raw[b - 1:b], W - (b - a), axis=0)])
+            m = reconstruct(model, own, steps=steps, sampler=sampler, w=w, seed=seed, noise=noise,
+                            vertical_th=vertical_th, batch=batch, contact=contact, hop=hop)
+            windows += int(m.info["windows"])
+            parts.append(m.frames(0, b - a).shifted(start=a))
+        motion = Motion.concat(parts)
+        motion.info = {**m.info, "frames": len(raw), "windows": windows, "segments": len(parts)}
+        return motion
     c_norm = model.normalizer.normalize_insole(raw)
     windows = np.stack([c_norm[p.start: p.start + W] for p in plans])  # [n_windows, W, 50]
     core = _Sampler(model, steps, sampler, w, _make_noise(model, seed, noise))

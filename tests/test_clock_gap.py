@@ -306,6 +306,13 @@ def test_a_segment_gets_the_poses_it_gets_alone(tiny: Path, cut: int, contact: b
             padded = np.concatenate([x[a:b], np.repeat(x[b - 1:b], W - (b - a), axis=0)])
             alone = _alone(model, padded, contact)
             assert np.array_equal(got.poses_normalized[a:b], alone.poses_normalized[: b - a]), (a, b)
+    if not contact:  # the batched form too (its batched products round differently)
+        from s2m_embedded.sequence import reconstruct
+
+        batched = reconstruct(model, x, steps=4, segments=[cut])
+        np.testing.assert_allclose(batched.poses_normalized, got.poses_normalized, atol=1e-5)
+        np.testing.assert_allclose(batched.global_joints, got.global_joints, atol=1e-5)
+        assert batched.info["segments"] == 2
     # the live form, fed in small pieces, is the same
     live = AdaptiveReconstructor(model, steps=4, sampler="ddpm", w=1.0, seed=0, vertical_th=False)
     pieces = [live.push(x[k:min(k + 7, cut)]) for k in range(0, cut, 7)]
