@@ -60,6 +60,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="steps of the one-core live window timed against ONNX Runtime's one thread "
                    "(default: the first of --steps; 0: none)")
     p.add_argument("--threads", type=int, default=None, help="threads (default: all cores)")
+    p.add_argument("--fixed-cores", action="store_true", help="every live call on all the threads (default: all or "
+                   "one per call, whichever the latest calls ran faster with, as a model whose cores nobody chose)")
     p.add_argument("--rounds", type=int, default=1,
                    help="repeat numpy, ONNX Runtime and torch in turn this many times (10 or more for the "
                    "median and 90th percentile to mean something); the per-side figures are each side's best "
@@ -121,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     onnx_ok = not args.no_onnx and _onnx_wanted(args)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(args.model) if args.model else random_bundle(Path(tmp) / "bench.s2m.npz", AUTHORS_CONFIG)
-        model = load_model(path, threads=threads)
+        model = load_model(path, threads=threads, adaptive=not args.fixed_cores)
         onnx_path: Optional[Path] = None
         if onnx_ok:
             if args.onnx:
@@ -145,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
     _time_window(model, 3, c, 2)  # warm-up: thread pool, BLAS buffers
     res: Dict[str, Any] = {"config": {k: cfg[k] for k in bundle.REQUIRED_CONFIG}, "threads": threads}
     print(f"s2m bench: d={cfg['hidden_dim']} layers={cfg['num_layers']} W={W} T={cfg['diffusion_T']}, "
-          f"{threads} threads, numpy {np.__version__}, BLAS {blas.LOADED.vendor} ({blas.LOADED.threading})", flush=True)
+          f"{threads} threads ({'fixed' if args.fixed_cores else 'all or one per call'}), numpy {np.__version__}, BLAS {blas.LOADED.vendor} ({blas.LOADED.threading})", flush=True)
     if blas.warning():
         print(blas.warning(), flush=True)
     n = int(round(args.offline_seconds * 30))

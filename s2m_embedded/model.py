@@ -279,7 +279,8 @@ class Model:
     """A loaded Step2Motion model. Thread-compatible: calls may run concurrently on one Model."""
 
     def __init__(self, manifest: Dict[str, Any], arrays: Dict[str, Dict[str, np.ndarray]],
-                 threads: Optional[int] = None, path: Optional[Path] = None, parallel: Optional[str] = None) -> None:
+                 threads: Optional[int] = None, path: Optional[Path] = None, parallel: Optional[str] = None,
+                 adaptive: Optional[bool] = None) -> None:
         self.manifest = manifest
         self.config: Dict[str, Any] = manifest["config"]
         self.normalizer = Normalizer.from_manifest(manifest["normalizer"])
@@ -301,7 +302,11 @@ class Model:
         net = self.denoiser
         self._shape = CallShape(layers=len(net.layers), window=net.window, tokens=3 * net.window, width=net.width,
                                 heads=net.layers[0].self_attn.heads, cross_heads=bundle.CROSS_HEADS)
-        self.execution = Execution(_DenoiseWork(net), self._shape, self.threads, self.parallel)
+        # Calls that do not name their cores run on all of them or on one, whichever is faster at
+        # the time (parallel/execution.py's CoreChooser): by default when nobody chose the cores.
+        env = os.environ.get("S2M_ADAPTIVE")
+        self.adaptive = adaptive if adaptive is not None else (env == "1" if env in ("0", "1") else not chosen)
+        self.execution = Execution(_DenoiseWork(net), self._shape, self.threads, self.parallel, self.adaptive)
         # Nobody chose the cores: one or all, whichever runs a live step faster here (cores.py).
         self.cores_choice: Optional[Dict[str, Any]] = None
         if not chosen and self.execution.cores > 1:
@@ -413,16 +418,20 @@ class _DenoiseWork:
         denoise_share(self.net, call, share, meet)
 
 
-def load_model(path: str | Path, threads: Optional[int] = None, parallel: Optional[str] = None) -> Model:
+def load_model(path: str | Path, threads: Optional[int] = None, parallel: Optional[str] = None,
+               adaptive: Optional[bool] = None) -> Model:
     """Load an `.s2m.npz` bundle written by s2m-convert (validated: format, version, shapes).
 
     threads: cores each step uses (default: $S2M_THREADS, else one or all this process may use,
     whichever runs a live step faster: measured once, cached, see cores.py).
     parallel: "processes" (default where os.fork exists) or "threads" (see parallel/); always honoured,
     also with a BLAS whose threads cannot be controlled (blas.py).
+    adaptive: each call on all of `threads` cores or on one, whichever the latest calls of its kind
+    ran faster with (parallel/execution.py's CoreChooser); default $S2M_ADAPTIVE (1 or 0), else on
+    when nobody chose `threads`.
     """
     manifest, arrays = bundle.read(path)
-    return Model(manifest, arrays, threads=threads, path=Path(path), parallel=parallel)
+    return Model(manifest, arrays, threads=threads, path=Path(path), parallel=parallel, adaptive=adaptive)
 
 
 # ---- preparation: the checkpoints' tensors, by their names, into the forms above -------------

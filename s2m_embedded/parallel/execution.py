@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import os
 import struct
+import time
 import warnings
 import weakref
 from dataclasses import dataclass
 from functools import partial
-from typing import Any, Callable, List, Optional, Sequence
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -37,6 +38,48 @@ MODES = ("processes", "threads")
 # slower elementwise kernels two had been best). Larger calls run in groups.
 WINDOWS_PER_CORE = 3
 MIN_ROWS_PER_CORE = 64  # below this a share's products are too small to pay for a meeting per layer
+
+
+class CoreChooser:
+    """All cores or one, per kind of call, from the calls' own times: the cheaper one, and the other
+    once every `probe` calls so that its figure stays current.
+
+    A call split by token rows meets once per layer, so it runs only as fast as its slowest
+    process is scheduled: while other programs keep the cores busy, each meeting waits for a
+    process that is off its CPU. Measured on the 2-core VM with other programs running (50-step
+    windows, d 256): 79.6 ms median per step on two processes against 45.3 ms on one, and on a
+    quiet machine 7 against 13 ms. Each choice's figure is a moving average (weight `alpha` on the
+    newest call), and the choice changes only when the other is `margin` faster.
+    """
+
+    def __init__(self, cores: int, probe: int = 48, alpha: float = 0.25, margin: float = 0.9) -> None:
+        self.cores, self.probe, self.alpha, self.margin = cores, probe, alpha, margin
+        self._kinds: Dict[Tuple[int, int, int], List[Any]] = {}  # kind -> [choice, {n: seconds}, calls]
+        self.calls = self.one_core_calls = 0
+
+    def pick(self, kind: Tuple[int, int, int]) -> int:
+        state = self._kinds.setdefault(kind, [self.cores, {}, 0])
+        choice, seen, calls = state
+        state[2] = calls + 1
+        other = 1 if choice == self.cores else self.cores
+        # the first calls measure both (two of the preferred first: a first call warms caches up)
+        if len(seen) < 2 and calls >= 2:
+            return other
+        return other if calls and calls % self.probe == 0 else choice
+
+    def record(self, kind: Tuple[int, int, int], n: int, seconds: float) -> None:
+        self.calls += 1
+        self.one_core_calls += n == 1
+        state = self._kinds[kind]
+        seen = state[1]
+        seen[n] = seconds if n not in seen else seen[n] + self.alpha * (seconds - seen[n])
+        choice = state[0]
+        other = 1 if choice == self.cores else self.cores
+        if other in seen and choice in seen and seen[other] < self.margin * seen[choice]:
+            state[0] = other
+
+    def choices(self) -> Dict[Tuple[int, int, int], int]:
+        return {k: v[0] for k, v in self._kinds.items()}
 
 
 def parallel_mode(requested: Optional[str]) -> str:
@@ -153,9 +196,11 @@ class Execution:
     """Runs a model's calls on its cores: serially (one core), or split between the calling thread
     and a crew of threads (`mode` "threads") or forked worker processes ("processes")."""
 
-    def __init__(self, work: Work, shape: CallShape, cores: int, mode: str = "none") -> None:
+    def __init__(self, work: Work, shape: CallShape, cores: int, mode: str = "none", adaptive: bool = False) -> None:
         self.work, self.shape, self.mode = work, shape, mode
         self.cores = cores if mode != "none" else 1
+        # calls whose caller did not say how many cores: all or one, whichever runs faster now
+        self.chooser = CoreChooser(self.cores) if adaptive and self.cores > 1 else None
         # windows per call that use every core best (a sequence's default chunk)
         self.call_windows = WINDOWS_PER_CORE * self.cores if mode == "processes" else 2
         self.crew: Optional[Crew] = None
@@ -195,6 +240,18 @@ class Execution:
         single-threaded around it. cores: at most this many (1: the calling thread alone)."""
         B = len(x)
         n = min(cores or self.cores, self.cores, max(B, self.shape.tokens // MIN_ROWS_PER_CORE))
+        if cores is None and n > 1 and self.chooser is not None:
+            kind = (B, conditioned, keep_from)
+            n = min(n, self.chooser.pick(kind))
+            t0 = time.perf_counter()
+            out = self._call(x, t, cond_keys, cond_values, conditioned, keep_from, n)
+            self.chooser.record(kind, n if n == 1 else self.cores, time.perf_counter() - t0)
+            return out
+        return self._call(x, t, cond_keys, cond_values, conditioned, keep_from, n)
+
+    def _call(self, x: np.ndarray, t: np.ndarray, cond_keys: Sequence[np.ndarray], cond_values: Sequence[np.ndarray],
+              conditioned: int, keep_from: int, n: int) -> np.ndarray:
+        B = len(x)
         whole = self.workers is not None and self.workers.broken is None
         try:
             if n > 1 and self.workers is not None:
