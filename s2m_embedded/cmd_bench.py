@@ -147,7 +147,8 @@ def run(args: argparse.Namespace) -> int:
     _time_window(model, 3, c, 2)  # warm-up: thread pool, BLAS buffers
     res: Dict[str, Any] = {"config": {k: cfg[k] for k in bundle.REQUIRED_CONFIG}, "threads": threads}
     print(f"s2m bench: d={cfg['hidden_dim']} layers={cfg['num_layers']} W={W} T={cfg['diffusion_T']}, "
-          f"{threads} threads ({'fixed' if args.fixed_cores else 'all or one per call'}), numpy {np.__version__}, BLAS {blas.LOADED.vendor} ({blas.LOADED.threading})", flush=True)
+          f"{threads} threads ({'fixed' if args.fixed_cores else 'all or one per call'}), numpy {np.__version__}, "
+          f"BLAS {blas.LOADED.vendor} ({blas.LOADED.threading})", flush=True)
     if blas.warning():
         print(blas.warning(), flush=True)
     n = int(round(args.offline_seconds * 30))
