@@ -51,6 +51,8 @@ BLOCK_BYTES = 4 << 20  # text parsed at a time
 MAX_LINE_BYTES = 1 << 20  # no export line comes near this; a longer one is not an export
 MAX_HEADER_LINES = 10_000
 MAX_EVENTS = 10_000  # marked events kept (a user marks a few; an export marking every row is cut here)
+# |time| in seconds: any clock in microseconds fits int64 below this (127 000 years), twice over
+MAX_TIME_S = 4e12
 
 # Per side, in feature order: (name without side and unit, accepted units after normalising).
 _PRESSURE_UNITS = ("n/cm²", "n/cm2", "n/cm^2")
@@ -635,6 +637,11 @@ class _Scan:
 
     def add(self, path: Path, chunk: _Chunk) -> None:
         t = chunk.table[:, 0]
+        odd = ~(np.abs(t) <= MAX_TIME_S)  # NaN too
+        if odd.any():
+            row = int(np.argmax(odd))
+            raise BridgeError(f"{path}:{chunk.numbers[row]}: time {t[row]:g} is not a time in seconds (finite, "
+                              f"under {MAX_TIME_S:g}): the file is damaged or not an OpenGo export")
         if self.t_previous is None:
             steps, first_row = np.diff(t), 1  # step k leads to row k + 1
         else:

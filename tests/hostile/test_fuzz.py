@@ -1,7 +1,9 @@
-"""Bounded fuzzing of the parsers of untrusted files: the checkpoint reader, the bundle loader and the
-session-file reader. Each case is a mutation of a valid file (bytes flipped, cut, repeated; for the
-zip formats also the pickle, the `.npy` headers or the manifest mutated inside a well-formed zip); a
-case must load or be refused with the parser's own error, never crash or take more than 200 MB.
+"""Bounded fuzzing of the parsers of untrusted files: the checkpoint reader, the bundle loader, the
+session-file reader and the OpenGo export reader (through `s2m replay`'s input loader). Each case is
+a mutation of a valid file (bytes flipped, cut, repeated; lines of the text formats deleted,
+repeated, swapped or given odd cells; for the zip formats also the pickle, the `.npy` headers or the
+manifest mutated inside a well-formed zip); a case must load or be refused with the parser's own
+error, never crash or take more than 200 MB.
 
 S2M_FUZZ_CASES sets the number of cases per parser (default 120, for CI); S2M_FUZZ_SEED the seed.
 By hand: `S2M_FUZZ_CASES=5000 python3 -m pytest -q tests/hostile/test_fuzz.py`.
@@ -145,6 +147,52 @@ def _session_seed(path: Path) -> Path:
     return rec.close()
 
 
+def mutate_lines(rng: random.Random, data: bytes, header_lines: List[bytes]) -> bytes:
+    """A text export with 1-3 of its lines deleted, repeated, swapped, given an odd cell, replaced
+    by a header line (`header_lines`) or mutated byte-wise."""
+    lines = data.split(b"\n")
+    for _ in range(rng.randint(1, 3)):
+        at = rng.randrange(len(lines))
+        op = rng.randrange(6)
+        if op == 0:
+            del lines[at]
+        elif op == 1:
+            lines.insert(at, lines[rng.randrange(len(lines))])
+        elif op == 2:
+            cells = lines[at].split(b"\t")
+            cells[rng.randrange(len(cells))] = rng.choice(
+                [b"", b"nan", b"inf", b"-1e400", b"1e39", b"x", b"99999999999999999999", b"-0", b"\xff"])
+            lines[at] = b"\t".join(cells)
+        elif op == 3:
+            lines[at] = rng.choice(header_lines)
+        elif op == 4:
+            j = rng.randrange(len(lines))
+            lines[at], lines[j] = lines[j], lines[at]
+        else:
+            lines[at] = mutate_bytes(rng, lines[at])
+    return b"\n".join(lines)
+
+
+def test_fuzz_opengo_reader(tmp_path: Path) -> None:
+    """An OpenGo export (a session's rows without the session header), read as `s2m replay` reads it."""
+    from firmware_bridge.synthetic import make_clip
+    from s2m_embedded.session_file import SessionRecorder
+
+    rec = SessionRecorder(tmp_path / "session.txt", {})
+    for sample in make_clip(4.0, seed=1, stand_first_s=1.5).samples():
+        rec.add(sample)
+    session = rec.close().read_bytes().split(b"\n")
+    seed = tmp_path / "seed.txt"
+    seed.write_bytes(b"\n".join(line for line in session if not line.startswith(b"# s2m session")))
+    report = run_under_limit("recording", [("seed", seed)], tmp_path)
+    assert report["results"][0]["outcome"] == "accepted", report
+    headers = [b"# Gain: nan", b"# time", b"\t" * 60, b"# time\tleft total force[N]", b"", b"#", b"0.5",
+               b"# Start time: 1e999", b"\xef\xbb\xbf# time"]
+    report = run_under_limit("recording", fuzz_files(tmp_path / "f", seed, ".txt",
+                                                     lambda rng, data: mutate_lines(rng, data, headers)), tmp_path)
+    assert_survived(report)
+
+
 def test_fuzz_session_file_reader(tmp_path: Path) -> None:
     seed = _session_seed(tmp_path / "seed.txt")
     report = run_under_limit("session", [("seed", seed)], tmp_path)
@@ -181,3 +229,27 @@ def test_fuzz_session_file_reader(tmp_path: Path) -> None:
 def _quiet_numpy():
     with np.errstate(all="ignore"):
         yield
+
+
+@pytest.mark.parametrize("time", [b"1e39", b"nan", b"-inf", b"5e12"])
+def test_a_time_beyond_any_clock_is_refused_in_one_line(tmp_path: Path, time: bytes) -> None:
+    """Found by the fuzzer (S2M_FUZZ_CASES=5000, seed 23): a row whose time is 1e39 made the rate
+    scan cast an out-of-range step to int64 (a RuntimeWarning, then nonsense)."""
+    import warnings
+
+    from firmware_bridge.errors import BridgeError
+    from s2m_embedded.errors import S2MError
+    from s2m_embedded.session_file import read_session
+
+    lines = _session_seed(tmp_path / "seed.txt").read_bytes().split(b"\n")
+    at = next(i for i, line in enumerate(lines) if line[:1].isdigit()) + 50
+    lines[at] = time + lines[at][lines[at].index(b"\t"):]
+    path = tmp_path / "odd.txt"
+    path.write_bytes(b"\n".join(lines))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises((BridgeError, S2MError)) as caught:
+            read_session(path)
+    message = str(caught.value)
+    assert f"{path}:{at + 1}:" in message and "\n" not in message, message
+    assert "not a time in seconds" in message or "time cell is empty" in message, message  # nan reads as empty

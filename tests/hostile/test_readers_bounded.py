@@ -20,7 +20,8 @@ def run_under_limit(kind: str, cases: List[Tuple[str, Path]], tmp_path: Path) ->
     listing = tmp_path / f"{kind}-cases.json"
     listing.write_text(json.dumps([(n, str(p)) for n, p in cases]))
     proc = subprocess.run([sys.executable, str(RUNNER), kind, str(listing), str(GROWTH_MB)],
-                          capture_output=True, text=True, cwd=crafted.REPO, timeout=120,
+                          capture_output=True, text=True, cwd=crafted.REPO,
+                          timeout=120 + 0.25 * len(cases),  # S2M_FUZZ_CASES may ask for thousands
                           env={**os.environ, "PYTHONPATH": str(crafted.REPO), "OPENBLAS_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout)
