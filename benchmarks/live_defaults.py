@@ -1,7 +1,7 @@
 """Does `s2m run` keep up with real time from its first window, with its defaults, on this machine?
 
-    python benchmarks/live_defaults.py [--seconds 60] [--recording WALK.txt] [--json out.json]
-                                       [-- EXTRA s2m run OPTIONS]
+    python benchmarks/live_defaults.py [--seconds 60] [--recording WALK.txt] [--against '--threads 1']
+                                       [--rounds 2] [--json out.json] [-- EXTRA s2m run OPTIONS]
 
 End to end as a new user runs it (README): `s2m simulate --synthetic` (1x real time, its --send-log
 noting when each sample left) -> pty -> `s2m run --port PTY --ring NAME --duration SECONDS` with
@@ -21,13 +21,15 @@ up. The run's own summary (frame-to-pose latency, frames left unreconstructed at
 lines) is printed too.
 
 The figures are absolute (real time is the baseline); a machine shared with other work makes
-them worse, not better, so say so beside them.
+them worse, not better, so say so beside them. `--against OPTIONS` runs a second setting in
+alternating rounds with the defaults and tabulates the medians of both.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import platform
 import re
 import subprocess
 import sys
@@ -39,6 +41,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from s2m_embedded import cores
 from s2m_embedded.ring import PoseReader
 
 CLI = [sys.executable, "-m", "s2m_embedded.cli"]
@@ -80,7 +83,7 @@ def _completed(sends: Dict[str, Tuple[np.ndarray, np.ndarray]], t_us: np.ndarray
 def measure(seconds: float, recording: Optional[Path], extra: Sequence[str], work: Path) -> Dict[str, object]:
     name = f"s2m_live_defaults_{os.getpid()}"
     log = work / "sends.txt"
-    source = [str(recording), "--loop"] if recording else ["--synthetic", str(seconds + 60)]
+    source = [str(recording), "--loop"] if recording else ["--synthetic", str(seconds + 20)]
     sim = subprocess.Popen([*CLI, "simulate", *source, "--speed", "1", "--send-log", str(log)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     device = sim.stdout.readline().strip()
@@ -184,23 +187,55 @@ def report(r: Dict[str, object]) -> List[str]:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seconds", type=float, default=60.0, help="length of the live run (default 60)")
+    p.add_argument("--seconds", type=float, default=60.0, help="length of each live run (default 60)")
     p.add_argument("--recording", type=Path, help="an OpenGo export for the simulator to loop (default: its "
                    "synthetic walk)")
+    p.add_argument("--against", metavar="OPTIONS",
+                   help="also run with these `s2m run` options (e.g. '--threads 1'), alternating with the defaults")
+    p.add_argument("--rounds", type=int, default=1, help="runs of each setting, alternating (default 1)")
     p.add_argument("--json", help="also write the results here")
-    p.add_argument("extra", nargs="*", help="more `s2m run` options, after --")
+    p.add_argument("extra", nargs="*", help="more `s2m run` options for every run, after --")
     args = p.parse_args(argv)
-    recording = args.recording
-    print(f"s2m simulate {recording or 'synthetic'} -> pty -> s2m run (defaults{', ' + ' '.join(args.extra) if args.extra else ''}) "  # noqa: E501
-          f"for {args.seconds:g} s; {os.cpu_count()} cores", flush=True)
+    settings = {"defaults": list(args.extra)}
+    if args.against:
+        settings[args.against] = list(args.extra) + args.against.split()
+    print(f"s2m simulate {args.recording or '--synthetic'} -> pty -> s2m run ({' | '.join(settings)}"
+          f"{', with ' + ' '.join(args.extra) if args.extra else ''}), {args.seconds:g} s each, {args.rounds} "
+          f"round(s); {os.cpu_count()} cores", flush=True)
     started = time.perf_counter()
+    results: Dict[str, List[Dict[str, object]]] = {name: [] for name in settings}
     with tempfile.TemporaryDirectory(prefix="s2m_live_") as tmp:
-        result = measure(args.seconds, recording, args.extra, Path(tmp))
-    print("\n".join(report(result)))
-    print(f"({time.perf_counter() - started:.0f} s; figures from a machine shared with other work)")
+        for r in range(args.rounds):
+            for name, extra in settings.items():
+                result = measure(args.seconds, args.recording, extra, Path(tmp))
+                results[name].append(result)
+                print(f"\n== {name}, round {r + 1} ==")
+                print("\n".join(report(result)), flush=True)
+    if len(settings) > 1 or args.rounds > 1:
+        print("\n| setting | runs | first window lag s | lag mean s | lag max s (x budget) | last / first third |"
+              " PASS |")
+        print("|---|---:|---:|---:|---:|---:|---:|")
+        for name, runs in results.items():
+            ok = [x for x in runs if "error" not in x]
+            if not ok:
+                print(f"| {name} | {len(runs)} | failed | | | | |")
+                continue
+            med = {k: float(np.median([float(x[k]) for x in ok]))  # type: ignore[arg-type]
+                   for k in ("lag_mean_s", "lag_max_s", "lag_first_third_s", "lag_last_third_s", "budget_s")}
+            first = float(np.median([x["windows"][0]["lag_s"] for x in ok]))  # type: ignore[index]
+            passes = sum(r.startswith("PASS") for x in ok for r in report(x))
+            print(f"| {name} | {len(ok)} | {first:.3f} | {med['lag_mean_s']:.3f} | {med['lag_max_s']:.3f} "
+                  f"({med['lag_max_s'] / med['budget_s']:.2f}) | {med['lag_last_third_s']:.2f} / "
+                  f"{med['lag_first_third_s']:.2f} | {passes}/{len(runs)} |")
+    for key, entry in cores.entries().items():  # what the default --threads picked (cached per machine and model)
+        if key.startswith(platform.node()):
+            print(f"cores cache: {key}: threads {entry.get('threads')} (one {entry.get('one_ms')} ms, "
+                  f"all {entry.get('all_ms')} ms a step)")
+    print(f"({time.perf_counter() - started:.0f} s; medians over rounds; figures from a machine shared with "
+          "other work)")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(result, f, indent=1)
+            json.dump(results, f, indent=1)
     return 0
 
 

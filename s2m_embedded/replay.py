@@ -121,8 +121,9 @@ def replay_input(model: Model, model_file: Path, data: ReplayInput, sampling: ar
                  before_files: Optional[Callable[[], None]] = None) -> ReplayResult:
     """One recording's offline replay (module docstring). `sampling` holds steps, sampler, w, seed,
     hop, vertical_th and contact; those left None are completed in place (`check_input`).
-    `sinks` get every window's poses before the files do, and are closed once the last window is
-    out (before the files are written); on any error every sink is aborted and no file written.
+    `sinks` get every window's poses, in their order, before the files do, and are closed in the
+    reverse order once the last window is out (before the files are written); on any error every
+    sink is aborted and no file written.
     `before_files` is called once the poses are all made, just before the files are written."""
     try:
         check_input(model, data, sampling, source)
@@ -158,7 +159,7 @@ def replay_input(model: Model, model_file: Path, data: ReplayInput, sampling: ar
                                      w=sampling.w, seed=sampling.seed, vertical_th=bool(sampling.vertical_th),
                                      on_poses=on_poses, contact=contact, raw_parts=raw_parts, hop=sampling.hop,
                                      segments=segments)
-        for sink in sinks:
+        for sink in reversed(sinks):  # the last given first: a ring's readers see the end before a paced queue drains
             sink.close()
     except BaseException:
         abort_all(every)
