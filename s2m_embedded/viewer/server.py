@@ -30,7 +30,7 @@ import numpy as np
 from firmware_bridge.synthetic.clips import CELL_X, CELL_Y
 
 from ..errors import S2MError
-from ..ring import PoseReader
+from ..ring import PoseReader, WriterGone
 from ..sequence import Motion
 from ..skeleton import JOINT_NAMES, PARENTS
 from .clip import PRESSURE_COLUMNS, contact_from_flags
@@ -165,8 +165,11 @@ class LiveFeed(threading.Thread):
                 while not self.stop.is_set():
                     if reader.written <= reader.position:  # the cheap look first: most polls find nothing
                         idle += 1
-                        if idle % EOF_CHECK_POLLS == 0 and reader.eof:  # closed: looked at a few times a second
-                            break
+                        if idle % EOF_CHECK_POLLS == 0:  # looked at a few times a second
+                            if reader.eof:
+                                break
+                            if not reader.closed and not reader.writer_alive():
+                                raise WriterGone(reader)  # no more poses will come: the page says so
                         self.stop.wait(self.poll_s)
                         continue
                     idle = 0

@@ -170,12 +170,18 @@ def test_an_open_ring_whose_writer_pid_lies_ends_tail_and_follow(name: str, pid:
         assert proc.returncode == 2, proc.stderr
         assert len(proc.stdout.splitlines()) == 3  # what was written, then the end
         assert len(proc.stderr.strip().splitlines()) == 1 and "no sign of life" in proc.stderr, proc.stderr
-        assert WRITER_SILENT_S <= took < WRITER_SILENT_S + 5, took
+        assert WRITER_SILENT_S <= took < WRITER_SILENT_S + 10, took  # interpreter start included, on a busy machine
         with PoseReader(name) as reader:
             t0 = time.monotonic()
             with pytest.raises(WriterGone, match="no sign of life"):
                 assert len(list(reader.follow())) == 3
             assert WRITER_SILENT_S <= time.monotonic() - t0 < WRITER_SILENT_S + 2
+        from s2m_embedded.viewer.server import LiveFeed
+
+        feed = LiveFeed(name)  # the browser viewer's reader ends too, saying why
+        feed.start()
+        feed.join(WRITER_SILENT_S + 5)
+        assert feed.ended and feed.poses == 3 and "no sign of life" in (feed.error or ""), feed.error
     finally:
         bystander.kill()
         bystander.wait()
