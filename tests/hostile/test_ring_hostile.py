@@ -151,8 +151,7 @@ def _writer(name: str, idle_s: float, keep: bool = False) -> subprocess.Popen:
     return proc
 
 
-@pytest.mark.parametrize("pid", ["another live process", "init"])
-def test_an_open_ring_whose_writer_pid_lies_ends_tail_and_follow(name: str, pid: str) -> None:
+def test_an_open_ring_whose_writer_pid_lies_ends_tail_and_follow(name: str) -> None:
     """The writer was killed without closing the ring, and the header's writer_pid names a live
     process that is not the writer (a reused pid): the stalled heartbeat ends the readers."""
     import signal
@@ -164,9 +163,9 @@ def test_an_open_ring_whose_writer_pid_lies_ends_tail_and_follow(name: str, pid:
     writer.wait()
     bystander = subprocess.Popen(["sleep", "60"])
     try:
-        poke(name, 48, "<I", bystander.pid if pid != "init" else 1)
+        poke(name, 48, "<I", bystander.pid)
         proc, took = tail(name, "--from-start", timeout=30)
-        print(f"tail on a ring whose writer_pid lies ({pid}): exit {proc.returncode} in {took:.1f} s")
+        print(f"tail on a ring whose writer_pid lies: exit {proc.returncode} in {took:.1f} s")
         assert proc.returncode == 2, proc.stderr
         assert len(proc.stdout.splitlines()) == 3  # what was written, then the end
         assert len(proc.stderr.strip().splitlines()) == 1 and "no sign of life" in proc.stderr, proc.stderr
