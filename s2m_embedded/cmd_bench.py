@@ -45,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"step counts, comma separated (default: {AUTHORS_STEPS} at the authors' config; "
                    "with --model, the steps that bundle recommends)")
     p.add_argument("--offline-seconds", type=float, default=60.0, metavar="S",
-                   help="length of the offline sequence (default 60)")
+                   help="length of the offline sequence (default 60; 0: no offline runs)")
     p.add_argument("--offline-steps", default=None, metavar="N[,N...]",
                    help="step counts for offline runs (default: --steps)")
     p.add_argument("--torch-offline-steps", default="200", metavar="N[,N...]",
@@ -151,15 +151,18 @@ def run(args: argparse.Namespace) -> int:
           f"BLAS {blas.LOADED.vendor} ({blas.LOADED.threading})", flush=True)
     if blas.warning():
         print(blas.warning(), flush=True)
-    n = int(round(args.offline_seconds * 30))
+    if args.offline_seconds < 0 or (0 < args.offline_seconds * 30 < W):
+        raise S2MError(f"--offline-seconds {args.offline_seconds:g}: give 0 (none) or at least one window, "
+                       f"{W / 30:.2f} s")
+    n = int(round(max(args.offline_seconds * 30, W)))
     n = W + ((n - W) // (W // 2)) * (W // 2)  # same frames as the torch loop (which needs the hop grid)
     raw = (model.normalizer.insoles_mean + model.normalizer.insoles_std
            * rng.standard_normal((n, 50))).astype(np.float32)
     torch_ok = not args.no_torch and _torch_available()
     torch_steps = [s for s in args.torch_offline_steps.split(",") if s]
-    onnx_offline = [int(s) for s in torch_steps if int(s) <= T]
+    onnx_offline = [int(s) for s in torch_steps if int(s) <= T] if args.offline_seconds > 0 else []
     # numpy's runs that torch is compared with go next to torch's: last in numpy's part of a round
-    offline_order = sorted(offline_steps, key=lambda s: str(s) in torch_steps)
+    offline_order = sorted(offline_steps, key=lambda s: str(s) in torch_steps) if args.offline_seconds > 0 else []
     rounds: List[Dict[str, Any]] = []
     for r in range(args.rounds):
         if args.rounds > 1:
