@@ -66,6 +66,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="repeat numpy, ONNX Runtime and torch in turn this many times (10 or more for the "
                    "median and 90th percentile to mean something); the per-side figures are each side's best "
                    "round, the summary its median and 90th percentile over every window of every round (default 1)")
+    p.add_argument("--live-windows", type=int, default=None, metavar="N",
+                   help="live windows timed per side and round (default: 600 steps' worth, at least 3)")
     p.add_argument("--json", metavar="FILE", help="also write the figures to this JSON file (default: none)")
 
 
@@ -163,17 +165,23 @@ def run(args: argparse.Namespace) -> int:
     onnx_offline = [int(s) for s in torch_steps if int(s) <= T] if args.offline_seconds > 0 else []
     # numpy's runs that torch is compared with go next to torch's: last in numpy's part of a round
     offline_order = sorted(offline_steps, key=lambda s: str(s) in torch_steps) if args.offline_seconds > 0 else []
+    if args.live_windows is not None and args.live_windows < 1:
+        raise S2MError(f"--live-windows {args.live_windows}: give at least 1")
+
+    def windows_of(steps: int) -> int:
+        return args.live_windows or max(3, 600 // steps)
+
     rounds: List[Dict[str, Any]] = []
     for r in range(args.rounds):
         if args.rounds > 1:
-            print(f"  round {r + 1} of {args.rounds}:", flush=True)
-        rd: Dict[str, Any] = {"live": {}, "offline": {}}
+            print(f"  round {r + 1} of {args.rounds} (load average {os.getloadavg()[0]:.2f}):", flush=True)
+        rd: Dict[str, Any] = {"live": {}, "offline": {}, "load_average": os.getloadavg()[0]}
         windows: Dict[str, List[float]] = {}  # "numpy live 200", ...: every window's seconds
         rd["windows"] = windows
 
         def numpy_live(rd: Dict[str, Any] = rd) -> None:
             for steps in steps_list:
-                times = _time_window(model, steps, c, max(3, 600 // steps))
+                times = _time_window(model, steps, c, windows_of(steps))
                 s, med = min(times), float(np.median(times))
                 rd["windows"][f"numpy live {steps}"] = times
                 rd["live"][str(steps)] = {"s_per_window": s, "ms_per_step": s / steps * 1e3, "rtf": s / hop_s,
@@ -183,14 +191,14 @@ def run(args: argparse.Namespace) -> int:
 
         def onnx_live(rd: Dict[str, Any] = rd) -> None:
             for steps in steps_list:
-                times = onnx_baseline.time_windows(ort[0], steps, c, max(3, 600 // steps))  # type: ignore[index]
+                times = onnx_baseline.time_windows(ort[0], steps, c, windows_of(steps))  # type: ignore[index]
                 rd["windows"][f"onnx live {steps}"] = times
                 print(f"  ONNX Runtime live {steps:>4} steps, {ort[0].threads} threads: "  # type: ignore[index]
                       f"{min(times) / steps * 1e3:7.2f} ms/step (median {np.median(times) / steps * 1e3:5.2f})",
                       flush=True)
 
         def one_core(numpy_first: bool, rd: Dict[str, Any] = rd) -> None:
-            steps, reps = one_core_steps, max(3, 600 // max(1, one_core_steps))
+            steps, reps = one_core_steps, windows_of(one_core_steps)
             sides = [("numpy", lambda: _time_window(model, steps, c, reps, threads=1)),
                      ("onnx", lambda: onnx_baseline.time_windows(ort[1], steps, c, reps))]  # type: ignore[index]
             for side, timed in sides if numpy_first else sides[::-1]:
