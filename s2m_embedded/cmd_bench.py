@@ -266,6 +266,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"  this round, offline {steps} steps: numpy {dt / rd['offline'][steps]['seconds']:.2f}x "
                       "faster than ONNX Runtime's sequential loop", flush=True)
         rounds.append(rd)
+        if args.json and r + 1 < args.rounds:  # what a run cut short has measured so far
+            Path(args.json).write_text(json.dumps({"partial": True, "rounds": rounds, **res}, indent=1))
     # each figure: the best round (this VM's speed drifts by 20-30 % over minutes, both sides alike)
     res["live"] = {k: min((rd["live"][k] for rd in rounds), key=lambda v: v["ms_per_step"]) for k in rounds[0]["live"]}
     res["offline"] = {k: min((rd["offline"][k] for rd in rounds), key=lambda v: v["seconds"])
