@@ -14,7 +14,9 @@ are built in an arena of shared memory so that the children read them in place.
 """
 from __future__ import annotations
 
+import collections
 import os
+import statistics
 import struct
 import time
 import warnings
@@ -48,13 +50,15 @@ class CoreChooser:
     process is scheduled: while other programs keep the cores busy, each meeting waits for a
     process that is off its CPU. Measured on the 2-core VM with other programs running (50-step
     windows, d 256): 79.6 ms median per step on two processes against 45.3 ms on one, and on a
-    quiet machine 7 against 13 ms. Each choice's figure is a moving average (weight `alpha` on the
-    newest call), and the choice changes only when the other is `margin` faster.
+    quiet machine 7 against 13 ms (docs/performance.md). Each choice's figure is the median of its
+    last `keep` calls, so that one lucky or unlucky call does not flip the choice, and the choice
+    changes only when the other is `margin` faster.
     """
 
-    def __init__(self, cores: int, probe: int = 48, alpha: float = 0.25, margin: float = 0.9) -> None:
-        self.cores, self.probe, self.alpha, self.margin = cores, probe, alpha, margin
-        self._kinds: Dict[Tuple[int, int, int], List[Any]] = {}  # kind -> [choice, {n: seconds}, calls]
+    def __init__(self, cores: int, probe: int = 48, keep: int = 5, margin: float = 0.9) -> None:
+        self.cores, self.probe, self.keep, self.margin = cores, probe, keep, margin
+        # kind -> [choice, {cores: the last `keep` seconds}, calls]
+        self._kinds: Dict[Tuple[int, int, int], List[Any]] = {}
         self.calls = self.one_core_calls = 0
 
     def pick(self, kind: Tuple[int, int, int]) -> int:
@@ -72,10 +76,11 @@ class CoreChooser:
         self.one_core_calls += n == 1
         state = self._kinds[kind]
         seen = state[1]
-        seen[n] = seconds if n not in seen else seen[n] + self.alpha * (seconds - seen[n])
+        seen.setdefault(n, collections.deque(maxlen=self.keep)).append(seconds)
         choice = state[0]
         other = 1 if choice == self.cores else self.cores
-        if other in seen and choice in seen and seen[other] < self.margin * seen[choice]:
+        if other in seen and choice in seen and statistics.median(seen[other]) < self.margin * statistics.median(
+                seen[choice]):
             state[0] = other
 
     def choices(self) -> Dict[Tuple[int, int, int], int]:
