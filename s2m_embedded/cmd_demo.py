@@ -1,13 +1,14 @@
 """`s2m demo`: reconstruct a held-out synthetic walk with the bundled demo model.
 
-    s2m demo [-o DIR] [--steps N] [--seconds S] [--seed S] [--contact on|off]
+    s2m demo [-o DIR] [--steps N] [--seconds S] [--seed S] [--contact ins|on|off]
 
 Needs nothing but this package: the walk and its insole readings are synthesised
 (firmware_bridge.synthetic, seeds the demo model never trained on), reconstructed from the insole
 readings alone, and compared with the synthetic ground truth. Writes DIR/demo.bvh (the
 reconstruction), DIR/truth.bvh (the ground truth) and DIR/demo.npz (poses, insole input,
 ground-truth `joints`, metrics); prints the paper's metrics. The contact stage (contact.py) plants
-the feet the insoles say are down unless `--contact off`; the raw output's metrics and both skate /
+the feet the insoles say are down unless `--contact off` (by default, `ins`, its root guided by the
+insoles' own INS on the walk's device-rate stream, contact_ins.py); the raw output's metrics and both skate /
 contact agreement figures are printed next to the stage's.
 """
 from __future__ import annotations
@@ -65,6 +66,6 @@ def run(args: argparse.Namespace) -> int:
     if args.threads is not None:
         check_threads(args.threads)
     result = run_demo(args.out, steps=args.steps, seconds=args.seconds, seed=args.seed, model_path=args.model,
-                      threads=args.threads, contact=args.contact == "on")
+                      threads=args.threads, contact=args.contact)
     report(result, sys.stdout)
     return 0

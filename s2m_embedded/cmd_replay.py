@@ -229,6 +229,8 @@ def _run(args: argparse.Namespace, signals: _Signals) -> int:
         print(f"s2m replay: published {len(motion)} poses to ring {ring.name!r} (now closed)", file=err)
     if result.raw_checks is not None:
         print(f"s2m replay: contact stage: {format_consistency(result.checks, result.raw_checks)}", file=err)
+        if result.ins_note:
+            print(f"s2m replay: contact stage: {result.ins_note}", file=err)
     else:
         print(f"s2m replay: no contact stage: {format_consistency(result.checks)}", file=err)
     if result.metrics is not None:

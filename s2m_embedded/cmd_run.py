@@ -206,7 +206,9 @@ def run(args: argparse.Namespace) -> int:
         "steps": recon.steps, "sampler": args.sampler, "w": args.w, "seed": args.seed,
         "hop": recon.hop, "latency_target_s": args.latency, "vertical_th": bool(args.vertical_th), "gain": gain,
         "calibration_s": calibration_s, "fps": FPS,
-        "max_gap_s": max_gap_s, "source_kind": "live", "contact": args.contact,
+        "max_gap_s": max_gap_s, "source_kind": "live",
+        # live the INS has no track yet (contact_ins.py): "ins" plants the feet as "on" does
+        "contact": "off" if args.contact == "off" else "on",
     }
     counters = Counters(steps=recon.steps, window=model.window)
     stop = threading.Event()
@@ -255,7 +257,7 @@ def run(args: argparse.Namespace) -> int:
                              counters, args.idle_exit)
         status = StatusThread(counters, source, printer, status_done)
         status.extra = net.status if net is not None else None
-        publisher = Publisher(sinks, counters, contact=args.contact == "on")
+        publisher = Publisher(sinks, counters, contact=args.contact != "off")
         inputs = spec + (f" + {args.port_right}" if args.port_right else "")
         printer(f"{inputs} -> {model_file.name} (W {model.window}, hop {recon.hop}, {recon.steps} steps "
                 f"{args.sampler})"

@@ -42,6 +42,7 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 
+from .contact_ins import InsTrack
 from .errors import S2MError
 from .sequence import Motion
 from .skeleton import rest_positions, underpressure_skeleton
@@ -72,6 +73,9 @@ class ContactParams:
     max_correction: float = 0.015  # m per frame: the most the root's step may differ from the model's
     root_follow: float = 1.0  # per frame, the share of the way the root goes to where the feet want it
     root_hold: float = 0.2  # per frame, the share of the way the root goes back to the model's path
+    # ... and to the INS-guided path (contact_ins.py): measured strides are held to more firmly, which
+    # also keeps a planted leg that cannot reach its anchor from dragging the body back
+    ins_root_hold: float = 0.4
     root_trust: float = 1.0  # each new anchor moves this share of the way to the model's root path
     percentile: float = 95.0  # the reference force: this percentile of a foot's total force
     history_frames: int = 1800  # live: reference forces from at most this many recent frames
@@ -221,8 +225,9 @@ class ContactStage:
     """
 
     def __init__(self, params: Optional[ContactParams] = None, *, reference: Optional[np.ndarray] = None,
-                 floor: Optional[float] = None, scale: Optional[float] = None) -> None:
+                 floor: Optional[float] = None, scale: Optional[float] = None, ins: Optional[InsTrack] = None) -> None:
         self.params = params or ContactParams()
+        self.ins = ins
         if self.params.ease_frames < 1:
             raise S2MError(f"ease_frames {self.params.ease_frames}: give at least 1")
         self.reference = None if reference is None else np.asarray(reference, np.float64).reshape(2)
@@ -235,6 +240,31 @@ class ContactStage:
         self._model_root = [0.0, 0.0, 0.0]  # the Motion's root of the last frame
         self._next: Optional[int] = None  # session frame index expected next
         self._history = np.empty((0, 2))
+        self._guide: Optional[List[float]] = None  # the guide root of the last frame (x, z)
+        self._guide_model = [0.0, 0.0]  # the Motion's root of the last frame (x, z), for its step
+
+    def _guided(self, start: int, model_root: np.ndarray) -> np.ndarray:
+        """The Motion's root with its horizontal steps replaced by the INS's where it is trusted
+        (contact_ins.py): the root the stage follows and places new anchors under."""
+        ins = self.ins
+        assert ins is not None
+        n = len(model_root)
+        idx = np.arange(start, start + n)
+        inside = (idx >= 0) & (idx < len(ins))
+        w = np.zeros(n)
+        step = np.zeros((n, 2))
+        w[inside] = ins.weight[idx[inside]]
+        step[inside] = ins.step[idx[inside]]
+        m = model_root[:, [0, 2]]
+        prev = np.concatenate([[self._guide_model], m[:-1]])
+        mixed = w[:, None] * step + (1.0 - w[:, None]) * (m - prev)
+        origin = np.asarray(self._guide_model if self._guide is None else self._guide)
+        g = origin + np.cumsum(mixed, axis=0)
+        self._guide = g[-1].tolist()
+        self._guide_model = m[-1].tolist()
+        out = model_root.copy()
+        out[:, 0], out[:, 2] = g[:, 0], g[:, 1]
+        return out
 
     def _reference(self, loads: np.ndarray) -> np.ndarray:
         if self.reference is not None:
@@ -265,6 +295,8 @@ class ContactStage:
         ref = self._reference(ld)
         rel = np.asarray(motion.relative_joints, np.float64)
         model_root = np.asarray(motion.root, np.float64)
+        if self.ins is not None:
+            model_root = self._guided(motion.start, model_root)
         if self._next is None:  # first chunk: body size, feet, floor; the root starts where the Motion's does
             if self.scale is None:
                 self.scale = leg_scale(rel)
@@ -277,7 +309,7 @@ class ContactStage:
         heel, ball = contact_points(rel, self.geometry)
         contact, lock, root, ankle_target, toe_w, ball_anchor = self._run(rel, heel, ball, model_root, ld, ref)
         new_rel = _pin_legs(rel, root, lock, ankle_target, toe_w, ball_anchor, self.geometry)
-        return _with_contact(motion, root, new_rel, contact, lock)
+        return _with_contact(motion, root, new_rel, contact, lock, "on" if self.ins is None else "ins")
 
     def _run(self, rel: np.ndarray, heel: np.ndarray, ball: np.ndarray, model_root: np.ndarray,
              loads: np.ndarray, ref: np.ndarray) -> tuple:
@@ -304,7 +336,7 @@ class ContactStage:
         ball_anchor = np.zeros((n, 2, 3))
         r, bias, prev_model = self._root, self._bias, self._model_root
         decay, trust, limit, follow = p.bias_decay, p.root_trust, p.max_correction, p.root_follow
-        hold, step_limit = p.root_hold, p.max_foot_step
+        hold, step_limit = (p.root_hold if self.ins is None else p.ins_root_hold), p.max_foot_step
         feet = self._feet
         for f in range(n):
             m = mroot[f]
@@ -615,25 +647,26 @@ def _toes_above_floor(rel: np.ndarray, root: np.ndarray, toe_clear: float) -> No
 
 
 def _with_contact(motion: Motion, root: np.ndarray, rel: np.ndarray, contact: np.ndarray,
-                  lock: np.ndarray) -> Motion:
+                  lock: np.ndarray, mode: str = "on") -> Motion:
     root32 = np.asarray(root, F32)
     rel32 = np.asarray(rel, F32)
     joints = np.concatenate([root32[:, None], root32[:, None] + rel32], axis=1)
     info = dict(motion.info)
-    info["contact"] = "on"
+    info["contact"] = mode
     return Motion(joints, root32, rel32, np.asarray(motion.poses_normalized, F32), fps=motion.fps,
                   start=motion.start, info=info, contact=contact, lock=np.asarray(lock, F32))
 
 
 def apply_contact(motion: Motion, insole: np.ndarray, *, params: Optional[ContactParams] = None,
-                  loads: Optional[np.ndarray] = None) -> Motion:
-    """The offline stage: reference forces and floor from the whole clip, then one causal pass."""
+                  loads: Optional[np.ndarray] = None, ins: Optional[InsTrack] = None) -> Motion:
+    """The offline stage: reference forces and floor from the whole clip, then one causal pass
+    (`ins`: the insoles' INS steps guide the root, contact_ins.py)."""
     p = params or ContactParams()
     ld = foot_loads(insole) if loads is None else np.asarray(loads, np.float64)
     if ld.shape != (len(motion), 2, 3):
         raise S2MError(f"contact stage: {len(motion)} poses but loads for {ld.shape[0]} frames")
     ref = np.maximum(np.percentile(ld[:, :, 2], p.percentile, axis=0), 1e-6)
-    stage = ContactStage(p, reference=ref)
+    stage = ContactStage(p, reference=ref, ins=ins)
     return stage.process(motion, insole, ld)
 
 
@@ -739,8 +772,14 @@ def format_consistency(stage: dict, raw: Optional[dict] = None) -> str:
     return f"{sk} · {ag}"
 
 
+CONTACT_MODES = ("ins", "on", "off")
+
+
 def add_contact_argument(parser: argparse.ArgumentParser) -> None:
-    """`--contact on|off`, shared by replay, run and demo."""
-    parser.add_argument("--contact", choices=("on", "off"), default="on",
-                        help="contact stage: plant the feet the insoles say are down (default on; "
-                             "off: the network's raw output)")
+    """`--contact ins|on|off`, shared by replay, run, demo and batch."""
+    parser.add_argument("--contact", choices=CONTACT_MODES, default="ins",
+                        help="contact stage: plant the feet the insoles say are down. ins (default): and move the "
+                             "root by the insoles' own foot-mounted INS where the device-rate samples are there and "
+                             "its strides pass its checks (OpenGo exports and session files in replay and batch, "
+                             "demo's synthetic stream), elsewhere (an .npz, live) as on; on: the root follows the "
+                             "planted feet and the network's steps; off: the network's raw output")

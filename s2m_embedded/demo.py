@@ -20,10 +20,12 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from firmware_bridge import synthetic
+from firmware_bridge.gait_report import series_from_samples
 
 from .atomic import atomic_file
 from .bvh import write_bvh
 from .contact import apply_contact, consistency
+from .contact_ins import track_from_series
 from .errors import S2MError
 from .floor import FloorPlacement
 from .metrics import compute_metrics, mpjpe, mpjpe_legs
@@ -120,10 +122,12 @@ class DemoResult:
 
 
 def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: Optional[int] = None, seed: int = 0,
-             sampler: Optional[str] = None, contact: bool = False) -> DemoResult:
+             sampler: Optional[str] = None, contact: Union[bool, str] = False) -> DemoResult:
     """Reconstruct `clip` from its insole readings and score it against its ground truth (steps and
-    sampler: the bundle's recommended ones unless given). With `contact` the contact stage plants
-    the feet (contact.apply_contact) and the raw output is scored too."""
+    sampler: the bundle's recommended ones unless given). With `contact` (True or "on"; "ins": its
+    root guided by the insoles' INS on the clip's sample stream, contact_ins.py) the contact stage
+    plants the feet (contact.apply_contact) and the raw output is scored too."""
+    mode = ("on" if contact else "off") if isinstance(contact, bool) else contact
     steps = model.default_steps if steps is None else steps
     sampler = model.default_sampler if sampler is None else sampler
     if not 1 <= steps <= model.diffusion_steps:  # the sequence loop reads 0 / None as the full chain
@@ -135,12 +139,18 @@ def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: Optional[int
     truth = clip.joints
     base = mean_pose_baseline(model, truth)
     raw_metrics, staged_s, checks = None, 0.0, {}
-    if contact:
+    if mode != "off":
         raw = motion
         started = time.perf_counter()
-        motion = apply_contact(raw, clip.insole)
+        ins = None
+        if mode == "ins":
+            try:
+                ins = track_from_series(series_from_samples(clip.samples()), clip.t, clip.insole)
+            except S2MError:
+                ins = None  # no INS track: the stage as "on"
+        motion = apply_contact(raw, clip.insole, ins=ins)
         staged_s = time.perf_counter() - started
-        motion.info = {**raw.info, "contact": "on"}
+        motion.info = {**raw.info, "contact": "on" if ins is None else "ins"}
         raw_metrics = compute_metrics(raw.global_joints, truth, clip.fps)
         checks = {"raw": consistency(raw.global_joints, clip.insole), "stage": consistency(motion.global_joints,
                                                                                         clip.insole),
@@ -198,7 +208,7 @@ def segment_summary(clip: synthetic.SyntheticClip) -> str:
 
 def run_demo(out_dir: PathLike = "s2m-demo", *, steps: Optional[int] = None, seconds: float = DEFAULT_SECONDS,
              seed: int = DEFAULT_SEED, model_path: Optional[PathLike] = None,
-             threads: Optional[int] = None, contact: bool = True) -> DemoResult:
+             threads: Optional[int] = None, contact: Union[bool, str] = True) -> DemoResult:
     """The whole demo: held-out walk -> reconstruction (-> contact stage) -> files in out_dir -> metrics."""
     check_out_dir(out_dir)  # before the work, not after it
     model = load_model(model_path, threads=threads) if model_path else load_default_model(threads)

@@ -11,7 +11,7 @@ from typing import Dict, Optional, Tuple
 import numpy as np
 
 from firmware_bridge.errors import BridgeError
-from firmware_bridge.gait_report import InsoleSeries, analyse, series_from_recording
+from firmware_bridge.gait_report import GaitReport, InsoleSeries, analyse, series_from_recording
 from firmware_bridge.opengo import read_opengo
 
 from .errors import S2MError
@@ -39,15 +39,23 @@ def root_path_m(root: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(floor, axis=0), axis=1).sum())
 
 
+def gait_report_of(path: Path, kind: str) -> Tuple[Optional[GaitReport], str]:
+    """(the insoles' own gait report of a recording, "") or (None, why not): it needs device-rate
+    samples, which OpenGo exports and session files have."""
+    if kind not in ("opengo", "session"):
+        return None, "an .npz has no device-rate samples for the insoles' own distance"
+    try:
+        return analyse(load_series(path)), ""
+    except (BridgeError, S2MError) as e:
+        return None, f"insoles' distance not measured ({e})"
+
+
 def insoles_distance(path: Path, kind: str) -> Tuple[Optional[float], Optional[int], str]:
     """(walking distance m, steps, "") of the insoles' own gait report of a recording, or (None,
-    None, why not): it needs device-rate samples, which OpenGo exports and session files have."""
-    if kind not in ("opengo", "session"):
-        return None, None, "an .npz has no device-rate samples for the insoles' own distance"
-    try:
-        report = analyse(load_series(path))
-    except (BridgeError, S2MError) as e:
-        return None, None, f"insoles' distance not measured ({e})"
+    None, why not) (`gait_report_of`)."""
+    report, note = gait_report_of(path, kind)
+    if report is None:
+        return None, None, note
     return float(report.walking_distance_m), len(report.steps), ""
 
 

@@ -22,10 +22,11 @@ import numpy as np
 
 from . import __version__
 from .contact import ContactStage, consistency
+from .contact_ins import InsTrack, ins_track
 from .errors import S2MError
 from .floor import FloorPlacement
 from .inputs import ReplayInput
-from .insole_gait import insoles_distance, root_path_m
+from .insole_gait import gait_report_of, root_path_m
 from .metrics import compute_metrics
 from .model import Model
 from .outputs import SkeletonArg, event_records
@@ -37,7 +38,7 @@ def reconstruct_windows(model: Model, insole: np.ndarray, *, steps: Optional[int
                         seed: int, vertical_th: bool,
                         on_poses: Callable[[Motion, int], None], contact: bool = False,
                         raw_parts: Optional[List[Motion]] = None, hop: Optional[int] = None,
-                        segments: Sequence[int] = ()) -> Motion:
+                        segments: Sequence[int] = (), ins: Optional[InsTrack] = None) -> Motion:
     """Reconstruct the whole sequence window by window; on_poses(new poses, windows done) after each.
 
     With `contact`, each window's poses go through the causal contact stage first (as `s2m run`
@@ -46,7 +47,7 @@ def reconstruct_windows(model: Model, insole: np.ndarray, *, steps: Optional[int
     stage start afresh (sequence.py, "Segments"); no part given to on_poses spans one."""
     W = model.window
     rec = Reconstructor(model, steps=steps, sampler=sampler, w=w, seed=seed, vertical_th=vertical_th, hop=hop)
-    stage = ContactStage() if contact else None
+    stage = ContactStage(ins=ins) if contact else None
     parts: List[Motion] = []
     windows = 0
 
@@ -68,7 +69,7 @@ def reconstruct_windows(model: Model, insole: np.ndarray, *, steps: Optional[int
         if a > 0:
             emit(rec.new_segment())
             if contact:
-                stage = ContactStage()
+                stage = ContactStage(ins=ins)
         start = a
         for end in range(a + W, b, rec.hop):
             emit(rec.push(insole[start:end]))
@@ -78,7 +79,7 @@ def reconstruct_windows(model: Model, insole: np.ndarray, *, steps: Optional[int
     emit(rec.flush())
     motion = Motion.concat(parts)
     motion.info = {"frames": len(motion), "windows": windows, "steps": rec.steps, "sampler": sampler, "w": w,
-                   "hop": rec.hop, "contact": "on" if contact else "off"}
+                   "hop": rec.hop, "contact": ("ins" if ins is not None else "on") if contact else "off"}
     return motion
 
 
@@ -101,6 +102,7 @@ class ReplayResult:
     insoles_note: str  # why there is no insoles' distance, else ""
     reconstruct_s: float  # the windows and the extra sinks' closing
     info: Dict[str, Any] = field(default_factory=dict)  # Motion.info of the reconstruction
+    ins_note: str = ""  # with contact "ins": how much of the INS guided the root, or why none did
 
 
 def check_input(model: Model, data: ReplayInput, sampling: argparse.Namespace, source: Path) -> None:
@@ -151,14 +153,29 @@ def replay_input(model: Model, model_file: Path, data: ReplayInput, sampling: ar
         if on_window is not None:
             on_window(done)
 
-    contact = sampling.contact == "on"
+    contact = sampling.contact != "off"
+    # the insoles' own gait report (device-rate samples: OpenGo exports and session files), made once:
+    # its distance is printed beside the root path, its INS tracks guide the stage's root (contact ins)
+    report, insoles_note = gait_report_of(source, data.kind)
+    ins: Optional[InsTrack] = None
+    ins_note = ""
+    if sampling.contact == "ins":
+        if report is None:
+            ins_note = "INS not used: " + (insoles_note if data.kind in ("opengo", "session")
+                                           else "an .npz has no device-rate samples")
+        else:
+            try:
+                ins = ins_track(report, frames.t_s, frames.features, segments)
+                ins_note = ins.summary()
+            except S2MError as e:
+                ins_note = f"INS not used ({e})"
     raw_parts: List[Motion] = []
     t0 = time.monotonic()
     try:
         motion = reconstruct_windows(model, frames.features, steps=sampling.steps, sampler=sampling.sampler,
                                      w=sampling.w, seed=sampling.seed, vertical_th=bool(sampling.vertical_th),
                                      on_poses=on_poses, contact=contact, raw_parts=raw_parts, hop=sampling.hop,
-                                     segments=segments)
+                                     segments=segments, ins=ins)
         for sink in reversed(sinks):  # the last given first: a ring's readers see the end before a paced queue drains
             sink.close()
     except BaseException:
@@ -180,7 +197,7 @@ def replay_input(model: Model, model_file: Path, data: ReplayInput, sampling: ar
         "vertical_th": bool(sampling.vertical_th), "gain": data.gain, "calibration_s": data.calibration_s,
         "fps": FPS, "max_gap_s": data.max_gap_s, "clock_gaps": data.clock_gaps, "frames": F,
         "dropped_frames": frames.dropped, "held_frames": frames.held, "events": len(data.events),
-        "contact": sampling.contact,
+        "contact": info["contact"],
     }
     files.metrics = metrics
     if before_files is not None:
@@ -188,8 +205,9 @@ def replay_input(model: Model, model_file: Path, data: ReplayInput, sampling: ar
     written = files.close()
     checks = consistency(motion.global_joints, frames.features)
     raw_checks = consistency(raw.global_joints, frames.features) if contact else None
-    distance, steps, note = insoles_distance(source, data.kind)
+    distance = float(report.walking_distance_m) if report is not None else None
+    steps = len(report.steps) if report is not None else None
     return ReplayResult(motion=motion, raw=raw, config=files.config, written=written, failed=dict(files.failed),
                         checks=checks, raw_checks=raw_checks, metrics=metrics, raw_metrics=raw_metrics,
                         root_path_m=root_path_m(motion.root), insoles_distance_m=distance, insoles_steps=steps,
-                        insoles_note=note, reconstruct_s=reconstruct_s, info=info)
+                        insoles_note=insoles_note, reconstruct_s=reconstruct_s, info=info, ins_note=ins_note)

@@ -1,0 +1,206 @@
+"""The insoles' own foot-mounted inertial navigation, as a guide for the contact stage's root.
+
+The network's legs stride too little: on real walks its root covers well under the distance the
+insoles' own gait report measures (firmware_bridge.gait_report: per-foot INS with zero-velocity
+updates at each stance). Where the device-rate samples are at hand (an OpenGo export, a session
+file, a synthetic clip's sample stream), `ins_track` turns both feet's INS tracks into a per-frame
+horizontal step of the body in the motion's own frame, and the contact stage (`ContactStage(ins=)`)
+moves its guide root by that step instead of the network's: new foot anchors are placed where the
+guide root puts the foot, so each stance's planted foot lands where the measured stride put it, the
+root follows the planted feet, and the path's turns are the INS's heading changes.
+
+- the body's step: the mean of both feet's INS displacement over the frame (each foot covers the
+  whole path, from standing to standing), positions interpolated at the frame times.
+- the frame: each foot's track is turned about the vertical onto the motion's frame by the
+  least-squares turn from the INS's world acceleration to the frame's world-frame acceleration of
+  the same foot (the model's input; both gravity-free), over a `yaw_window_s` window (the
+  orientation filter's and the INS's headings both drift slowly), so it holds in any frame the
+  frames are in: an OpenGo export's calibrated heading or a synthetic clip's own.
+- reliability, per stride (ZUPT to ZUPT of one foot): rejected when its floor length exceeds
+  `max_stride_m`, its speed (length over the time between the two ZUPT intervals) `max_speed_m_s`,
+  its velocity error at the next ZUPT (the residual the drift correction removes) `max_residual_m_s`,
+  or when a gap of either foot's samples lies within it. A foot whose INS acceleration agrees with
+  the frames' less than `min_agreement` (normalised correlation) is not used at all. Frames before
+  a foot's first and after its last ZUPT are not covered.
+- blending: a frame where both feet are covered has weight 1, else 0, and the weight ramps over
+  `ease_frames` frames; the guide root moves by weight x INS step + (1 - weight) x the network's step,
+  so switching between them changes the velocity, never the position.
+
+`ContactStage` stays causal given the per-frame steps: offline they come from the whole recording
+(`ins_track`); a live stage without them falls back to the network's step.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, Optional, Sequence
+
+import numpy as np
+
+from firmware_bridge.errors import BridgeError
+from firmware_bridge.features import ACC, FEATURES_PER_SIDE, SIDES
+from firmware_bridge.gait_events import gap_between
+from firmware_bridge.gait_report import GaitReport, InsoleSeries, analyse
+
+from .errors import S2MError
+
+
+@dataclass(frozen=True)
+class InsParams:
+    """When a stride of the INS is trusted, and how its frame is found."""
+
+    max_stride_m: float = 2.6  # floor length of one foot's stride (the fast shared walk: up to 2.04)
+    max_speed_m_s: float = 3.5  # stride length over the time between its ZUPT intervals
+    max_residual_m_s: float = 1.5  # velocity error at the next ZUPT (shared walks: up to 1.09)
+    min_agreement: float = 0.8  # INS vs frame world acceleration, normalised correlation (shared walks: 0.9996)
+    yaw_window_s: float = 10.0
+    ease_frames: int = 4
+
+
+@dataclass
+class InsTrack:
+    """The INS's horizontal step of the body per model frame, in the motion's frame."""
+
+    step: np.ndarray  # [F, 2] (x, z) m per frame: the step into frame f from frame f - 1
+    weight: np.ndarray  # [F] 0..1, eased: how much of the step the guide root takes from the INS
+    distance_m: float  # the insoles' walking distance (gait report)
+    strides: int  # strides of both feet
+    rejected: int  # of those, not trusted
+    yaw_deg: Dict[str, float]  # each foot's median turn onto the motion's frame
+    agreement: Dict[str, float]  # each foot's acceleration agreement with the frames
+
+    def __len__(self) -> int:
+        return len(self.step)
+
+    @property
+    def coverage(self) -> float:
+        """Share of the frames taking the INS's step whole."""
+        return float(np.mean(self.weight >= 1.0)) if len(self.weight) else 0.0
+
+    def summary(self) -> str:
+        return (f"INS fused: {self.strides - self.rejected} of {self.strides} strides trusted, "
+                f"{100 * self.coverage:.0f} % of frames")
+
+
+def _stride_ok(track, events, params: InsParams) -> np.ndarray:
+    """[S-1] whether each stride (ZUPT i -> i+1) of a foot's track is trusted."""
+    z = track.zupt
+    if len(z) < 2:
+        return np.zeros(0, bool)
+    t = track.t_s
+    dt = np.diff(t)[:, None]
+    vel = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (track.acc_world[1:] + track.acc_world[:-1]) * dt, 0)])
+    residual = np.linalg.norm(vel[z[1:, 0]] - vel[z[:-1, 1]], axis=1)
+    span = np.maximum(t[z[1:, 0]] - t[z[:-1, 1]], 1e-6)
+    length = track.stride_length_m
+    ok = (length <= params.max_stride_m) & (length / span <= params.max_speed_m_s) \
+        & (residual <= params.max_residual_m_s) & np.isfinite(length) & np.isfinite(residual)
+    gaps = np.array([not gap_between(events, t[z[j, 1]], t[z[j + 1, 0]]) for j in range(len(length))], bool)
+    return ok & gaps
+
+
+def _sample_trust(track, ok: np.ndarray) -> np.ndarray:
+    """[n] whether each sample of a foot lies in a ZUPT interval or a trusted stride."""
+    n = len(track.t_s)
+    z = track.zupt
+    trust = np.zeros(n, bool)
+    for s, e in z:
+        trust[s:e + 1] = True
+    for j in np.nonzero(ok)[0]:
+        trust[z[j, 1]:z[j + 1, 0] + 1] = True
+    return trust
+
+
+def _turn(a: np.ndarray, b: np.ndarray, window: int) -> tuple:
+    """Per frame, the turn about the vertical (rad) taking a [F, 3] onto b [F, 3] in least squares over a
+    Hann window of `window` frames (the whole sequence's fit where they hardly move), and the whole
+    sequence's normalised agreement."""
+    cross = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    dot = a[:, 0] * b[:, 0] + a[:, 2] * b[:, 2]
+    n = len(a)
+    w = np.hanning(max(3, min(window, n - 1 - (n - 1) % 2)) + 1) if n > 3 else np.ones(1)
+    lc, ld = np.convolve(cross, w, "same")[:n], np.convolve(dot, w, "same")[:n]
+    yaw = np.arctan2(lc + 1e-3 * cross.sum(), ld + 1e-3 * dot.sum())
+    na = float(np.sum(a[:, [0, 2]] ** 2))
+    nb = float(np.sum(b[:, [0, 2]] ** 2))
+    agreement = float(np.hypot(cross.sum(), dot.sum()) / np.sqrt(max(na * nb, 1e-30)))
+    return yaw, agreement
+
+
+def ins_track(report: GaitReport, frame_t: np.ndarray, frame_features: np.ndarray,
+              segments: Sequence[int] = (), params: Optional[InsParams] = None) -> InsTrack:
+    """The per-frame INS step (module docstring) of a gait report's tracks, for model frames at times
+    frame_t [F] (the report's clock) with features [F, 50]; `segments`: frames after a clock gap."""
+    p = params or InsParams()
+    t = np.asarray(frame_t, np.float64)
+    x = np.asarray(frame_features, np.float64)
+    F = len(t)
+    if x.shape != (F, 2 * FEATURES_PER_SIDE):
+        raise S2MError(f"INS guide: {F} frame times but features of shape {list(x.shape)}")
+    steps = np.zeros((2, F, 2))
+    covered = np.zeros((2, F), bool)
+    strides = rejected = 0
+    yaw_deg: Dict[str, float] = {}
+    agreement: Dict[str, float] = {}
+    for k, side in enumerate(SIDES):
+        track = report.tracks[side]
+        ok = _stride_ok(track, report.events, p)
+        strides += len(ok)
+        rejected += int((~ok).sum())
+        ts = track.t_s
+        pos = np.stack([np.interp(t, ts, track.position[:, i]) for i in (0, 2)], -1)
+        acc = np.stack([np.interp(t, ts, track.acc_world[:, i]) for i in range(3)], -1)
+        lo = k * FEATURES_PER_SIDE + ACC.start
+        yaw, agree = _turn(acc, x[:, lo:lo + 3], int(round(p.yaw_window_s * 30.0)))
+        yaw_deg[side] = float(np.degrees(np.median(yaw)))
+        agreement[side] = agree
+        if agree < p.min_agreement or not len(track.zupt):
+            continue
+        d = np.zeros((F, 2))
+        d[1:] = np.diff(pos, axis=0)
+        c, s = np.cos(yaw), np.sin(yaw)
+        steps[k, :, 0] = c * d[:, 0] + s * d[:, 1]
+        steps[k, :, 1] = -s * d[:, 0] + c * d[:, 1]
+        # a frame is covered when every sample between it and the frame before is trusted, and it
+        # lies within the foot's ZUPT-bounded track
+        bad = np.concatenate([[0], np.cumsum(~_sample_trust(track, ok))])
+        first, last = ts[track.zupt[0, 0]], ts[track.zupt[-1, 1]]
+        lo_i = np.searchsorted(ts, np.concatenate([[t[0]], t[:-1]]), side="left")
+        hi_i = np.searchsorted(ts, t, side="right")
+        cov = (bad[hi_i] - bad[lo_i] == 0) & (t >= first) & (t <= last)
+        cov[0] = False
+        covered[k] = cov
+    both = covered[0] & covered[1]
+    for s in segments:  # nothing is integrated across a clock gap
+        if 0 <= s < F:
+            both[s] = False
+    return InsTrack(step=(0.5 * (steps[0] + steps[1])).astype(np.float64), weight=_eased(both, p.ease_frames),
+                    distance_m=float(report.walking_distance_m), strides=strides, rejected=rejected,
+                    yaw_deg=yaw_deg, agreement=agreement)
+
+
+def _eased(on: np.ndarray, ease_frames: int) -> np.ndarray:
+    """Weights 0 where `on` is off, ramping up (smoothstep) over the first `ease_frames` frames of each
+    run where it is on and down over its last ones, so an uncovered frame never takes an INS step."""
+    n = max(1, int(ease_frames))
+    fwd = np.zeros(len(on))
+    bwd = np.zeros(len(on))
+    r = 0
+    for f, v in enumerate(on.tolist()):
+        r = r + 1 if v else 0
+        fwd[f] = r
+    r = 0
+    for f in range(len(on) - 1, -1, -1):
+        r = r + 1 if on[f] else 0
+        bwd[f] = r
+    ramp = np.minimum(np.minimum(fwd, bwd) / (n + 1), 1.0)
+    return ramp * ramp * (3.0 - 2.0 * ramp)
+
+
+def track_from_series(series: Dict[str, InsoleSeries], frame_t: np.ndarray, frame_features: np.ndarray,
+                      segments: Sequence[int] = (), params: Optional[InsParams] = None) -> InsTrack:
+    """`ins_track` of both sides' device-rate samples (their gait report is made here)."""
+    try:
+        report = analyse(series)
+    except BridgeError as e:
+        raise S2MError(f"the insoles' INS is not available ({e})") from None
+    return ins_track(report, frame_t, frame_features, segments, params)
