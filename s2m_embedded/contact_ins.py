@@ -77,8 +77,16 @@ class InsTrack:
         return float(np.mean(self.weight >= 1.0)) if len(self.weight) else 0.0
 
     def summary(self) -> str:
+        if self.strides == 0 and not self.yaw_deg:
+            return f"INS fused (the recording's own INS guide), {100 * self.coverage:.0f} % of frames"
         return (f"INS fused: {self.strides - self.rejected} of {self.strides} strides trusted, "
                 f"{100 * self.coverage:.0f} % of frames")
+
+    @classmethod
+    def recorded(cls, step: np.ndarray, weight: np.ndarray) -> InsTrack:
+        """The guide an output `.npz` carries (outputs.py: ins_step, ins_weight)."""
+        return cls(step=np.asarray(step, np.float64), weight=np.asarray(weight, np.float64),
+                   distance_m=float("nan"), strides=0, rejected=0, yaw_deg={}, agreement={})
 
 
 def _stride_ok(track, events, params: InsParams) -> np.ndarray:

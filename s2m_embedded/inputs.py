@@ -47,6 +47,9 @@ class ReplayInput:
     header: Dict[str, str] = field(default_factory=dict)  # a session recording's header lines
     events: List[Event] = field(default_factory=list)  # an OpenGo export's marked events
     max_gap_s: Optional[float] = None  # the clock gap that ends a segment (recordings of samples)
+    # an output .npz's INS guide of the contact stage (outputs.py: ins_step [F, 2], ins_weight [F])
+    ins_step: Optional[np.ndarray] = None
+    ins_weight: Optional[np.ndarray] = None
 
     @property
     def clock_gaps(self) -> int:
@@ -65,7 +68,7 @@ def _is_session_file(path: Path) -> bool:
 
 def _load_npz(path: Path) -> ReplayInput:
     data = bounded.read_npz(path, MAX_NPZ_INPUT_BYTES, ".npz recording", dtypes="biufU")
-    for key in ("insole", "joints", "t", "flags"):
+    for key in ("insole", "joints", "t", "flags", "ins_step", "ins_weight"):
         if key in data and data[key].dtype.kind not in "biuf":
             raise S2MError(f"{path}: '{key}' holds {data[key].dtype} values, numbers expected")
     if "insole" not in data:
@@ -84,7 +87,19 @@ def _load_npz(path: Path) -> ReplayInput:
     t = np.asarray(data["t"], np.float64) if "t" in data and data["t"].shape == (F,) else np.arange(F) / FPS
     flags = np.asarray(data["flags"], np.uint32) if "flags" in data and data["flags"].shape == (F,) \
         else np.zeros(F, np.uint32)
-    return ReplayInput(FrameTable(t, insole, flags), "npz", truth)
+    result = ReplayInput(FrameTable(t, insole, flags), "npz", truth)
+    if "ins_step" in data or "ins_weight" in data:
+        step = np.asarray(data.get("ins_step", np.zeros(0)), np.float64)
+        weight = np.asarray(data.get("ins_weight", np.zeros(0)), np.float64)
+        if step.shape != (F, 2) or weight.shape != (F,):
+            raise S2MError(f"{path}: 'ins_step' {list(step.shape)} and 'ins_weight' {list(weight.shape)}: "
+                           f"[{F}, 2] and [{F}] expected together (or neither)")
+        if not (np.isfinite(step).all() and np.isfinite(weight).all() and weight.min(initial=0) >= 0
+                and weight.max(initial=0) <= 1 and np.abs(step).max(initial=0) <= 1.0):
+            raise S2MError(f"{path}: 'ins_step' must be finite metres per frame (at most 1) and 'ins_weight' "
+                           "within 0..1")
+        result.ins_step, result.ins_weight = step, weight
+    return result
 
 
 def load_input(path: Path, gain: Optional[float] = None, calibration_s: Optional[float] = None,

@@ -32,7 +32,10 @@ starts afresh there, sequence.py "Segments").
 
 Contact state, when the stage ran: the `.npz` has `contact` [F, 4] uint8 (L heel, L toe, R heel, R toe
 loaded, 0/1) and `foot_lock` [F, 2] float32 (the stage's lock weight, L and R, 0..1); each `.jsonl`
-line has "contact": [lh, lt, rh, rt] and "lock": [l, r].
+line has "contact": [lh, lt, rh, rt] and "lock": [l, r]. When the insoles' INS guided the stage's root
+(`--contact ins`, contact_ins.py), the `.npz` also has `ins_step` [F, 2] float64 (the INS's body step
+into each frame, x and z, metres) and `ins_weight` [F] float64 (0..1, how much of it was taken), so a
+replay of the `.npz`, which has no device-rate samples, makes the same poses.
 """
 from __future__ import annotations
 
@@ -127,8 +130,9 @@ def _flags_or_zero(flags: Optional[np.ndarray], n: int) -> np.ndarray:
 def npz_arrays(motion: Motion, *, config: Dict[str, Any], insole: Optional[np.ndarray] = None,
                flags: Optional[np.ndarray] = None, t: Optional[np.ndarray] = None,
                metrics: Optional[Dict[str, float]] = None,
-               events: Optional[Sequence[Dict[str, Any]]] = None) -> Dict[str, np.ndarray]:
-    """The arrays of a pose `.npz` (module docstring)."""
+               events: Optional[Sequence[Dict[str, Any]]] = None,
+               extra: Optional[Dict[str, np.ndarray]] = None) -> Dict[str, np.ndarray]:
+    """The arrays of a pose `.npz` (module docstring); `extra`: more arrays (the INS guide)."""
     n = len(motion)
     arrays: Dict[str, np.ndarray] = {
         "global_joints": np.asarray(motion.global_joints, F32),
@@ -150,15 +154,18 @@ def npz_arrays(motion: Motion, *, config: Dict[str, Any], insole: Optional[np.nd
         arrays["metrics"] = np.asarray(json.dumps(metrics, sort_keys=True))
     if events is not None:
         arrays["events"] = np.asarray(json.dumps(list(events), sort_keys=True))
+    for k, v in (extra or {}).items():
+        arrays[k] = np.asarray(v)
     return arrays
 
 
 def write_npz(path: Union[str, Path], motion: Motion, *, config: Dict[str, Any],
               insole: Optional[np.ndarray] = None, flags: Optional[np.ndarray] = None,
               t: Optional[np.ndarray] = None, metrics: Optional[Dict[str, float]] = None,
-              events: Optional[Sequence[Dict[str, Any]]] = None) -> None:
+              events: Optional[Sequence[Dict[str, Any]]] = None, extra: Optional[Dict[str, np.ndarray]] = None) -> None:
     """Write a pose `.npz` atomically."""
-    arrays = npz_arrays(motion, config=config, insole=insole, flags=flags, t=t, metrics=metrics, events=events)
+    arrays = npz_arrays(motion, config=config, insole=insole, flags=flags, t=t, metrics=metrics, events=events,
+                        extra=extra)
     with atomic_file(Path(path), "wb") as f:
         np.savez(f, **arrays)
 
@@ -225,7 +232,8 @@ def write_outputs(paths: Sequence[Union[str, Path]], motion: Motion, *, config: 
                   t: Optional[np.ndarray] = None, skeleton: SkeletonArg = None,
                   metrics: Optional[Dict[str, float]] = None,
                   events: Optional[Sequence[Dict[str, Any]]] = None,
-                  failed: Optional[Dict[Path, str]] = None) -> List[Path]:
+                  failed: Optional[Dict[Path, str]] = None,
+                  extra: Optional[Dict[str, np.ndarray]] = None) -> List[Path]:
     """Write `motion` to every path, the format chosen by its extension; returns the paths written.
 
     `events` (`event_records`) go into the `.npz` (`events`, JSON text) and onto their frames'
@@ -238,7 +246,7 @@ def write_outputs(paths: Sequence[Union[str, Path]], motion: Motion, *, config: 
         try:
             if kind == "npz":
                 write_npz(path, motion, config=config, insole=insole, flags=flags, t=t, metrics=metrics,
-                          events=events)
+                          events=events, extra=extra)
             elif kind == "jsonl":
                 write_jsonl(path, motion, flags=flags, t=t, events=events)
             else:

@@ -160,7 +160,10 @@ def replay_input(model: Model, model_file: Path, data: ReplayInput, sampling: ar
     ins: Optional[InsTrack] = None
     ins_note = ""
     if sampling.contact == "ins":
-        if report is None:
+        if data.ins_step is not None and data.ins_weight is not None:
+            ins = InsTrack.recorded(data.ins_step, data.ins_weight)
+            ins_note = ins.summary()
+        elif report is None:
             ins_note = "INS not used: " + (insoles_note if data.kind in ("opengo", "session")
                                            else "an .npz has no device-rate samples")
         else:
@@ -200,6 +203,8 @@ def replay_input(model: Model, model_file: Path, data: ReplayInput, sampling: ar
         "contact": info["contact"],
     }
     files.metrics = metrics
+    if ins is not None and contact:
+        files.extra = {"ins_step": ins.step, "ins_weight": ins.weight}
     if before_files is not None:
         before_files()
     written = files.close()

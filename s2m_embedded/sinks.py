@@ -102,6 +102,7 @@ class ClipFiles:
         self.skeleton = skeleton
         self.events = events
         self.metrics: Optional[Dict[str, float]] = None  # the caller's, written into the .npz at close()
+        self.extra: Dict[str, np.ndarray] = {}  # more .npz arrays from the caller (outputs.npz_arrays)
         self.failed: Dict[Path, str] = {}  # outputs that could not be written, and why (the others are)
         self._parts: List[Motion] = []
         self._t: List[np.ndarray] = []
@@ -127,7 +128,7 @@ class ClipFiles:
         return write_outputs(self.paths, Motion.concat(parts), config=self.config,
                              insole=np.concatenate(self._insole), flags=np.concatenate(self._flags),
                              t=np.concatenate(self._t), skeleton=self.skeleton, metrics=self.metrics,
-                             events=self.events, failed=self.failed)
+                             events=self.events, failed=self.failed, extra=self.extra)
 
     def abort(self) -> None:
         self._parts = []

@@ -119,7 +119,9 @@ def test_npz_input_with_ground_truth_prints_the_metrics(replayed: dict, bundle: 
     truth = npz["global_joints"].copy()
     truth[:, 1, 0] += 0.21  # LeftUpLeg 21 cm off -> MPJPE 1 cm, MPJPE_legs 21/8 cm
     src = tmp_path / "clip.npz"
-    np.savez(src, insole=npz["insole"], joints=truth)
+    # the INS guide of the contact stage travels with the frames: without it (an .npz has no device-rate
+    # samples) the root would follow the network's steps, not the insoles' strides
+    np.savez(src, insole=npz["insole"], joints=truth, ins_step=npz["ins_step"], ins_weight=npz["ins_weight"])
     out = tmp_path / "again.npz"
     result = s2m(str(src), "--model", str(bundle), "--steps", "4", "-o", str(out))
     assert result.returncode == 0, result.stderr
