@@ -243,9 +243,10 @@ class ContactStage:
         self._guide: Optional[List[float]] = None  # the guide root of the last frame (x, z)
         self._guide_model = [0.0, 0.0]  # the Motion's root of the last frame (x, z), for its step
 
-    def _guided(self, start: int, model_root: np.ndarray) -> np.ndarray:
+    def _guided(self, start: int, model_root: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """The Motion's root with its horizontal steps replaced by the INS's where it is trusted
-        (contact_ins.py): the root the stage follows and places new anchors under."""
+        (contact_ins.py): the root the stage follows and places new anchors under; and the INS's
+        weight per frame."""
         ins = self.ins
         assert ins is not None
         n = len(model_root)
@@ -264,7 +265,7 @@ class ContactStage:
         self._guide_model = m[-1].tolist()
         out = model_root.copy()
         out[:, 0], out[:, 2] = g[:, 0], g[:, 1]
-        return out
+        return out, w
 
     def _reference(self, loads: np.ndarray) -> np.ndarray:
         if self.reference is not None:
@@ -295,8 +296,9 @@ class ContactStage:
         ref = self._reference(ld)
         rel = np.asarray(motion.relative_joints, np.float64)
         model_root = np.asarray(motion.root, np.float64)
+        guided = np.zeros(n)
         if self.ins is not None:
-            model_root = self._guided(motion.start, model_root)
+            model_root, guided = self._guided(motion.start, model_root)
         if self._next is None:  # first chunk: body size, feet, floor; the root starts where the Motion's does
             if self.scale is None:
                 self.scale = leg_scale(rel)
@@ -307,12 +309,14 @@ class ContactStage:
         assert self.geometry is not None
         self._next = motion.start + n
         heel, ball = contact_points(rel, self.geometry)
-        contact, lock, root, ankle_target, toe_w, ball_anchor = self._run(rel, heel, ball, model_root, ld, ref)
+        contact, lock, root, ankle_target, toe_w, ball_anchor = self._run(rel, heel, ball, model_root, ld, ref,
+                                                                           guided)
         new_rel = _pin_legs(rel, root, lock, ankle_target, toe_w, ball_anchor, self.geometry)
-        return _with_contact(motion, root, new_rel, contact, lock, "on" if self.ins is None else "ins")
+        guiding = self.ins is not None and float(np.max(self.ins.weight, initial=0.0)) > 0.0
+        return _with_contact(motion, root, new_rel, contact, lock, "ins" if guiding else "on")
 
     def _run(self, rel: np.ndarray, heel: np.ndarray, ball: np.ndarray, model_root: np.ndarray,
-             loads: np.ndarray, ref: np.ndarray) -> tuple:
+             loads: np.ndarray, ref: np.ndarray, guided: np.ndarray) -> tuple:
         """The sequential part, in plain floats: contact, ramps, anchors and the root, per frame."""
         p = self.params
         n = len(rel)
@@ -336,7 +340,9 @@ class ContactStage:
         ball_anchor = np.zeros((n, 2, 3))
         r, bias, prev_model = self._root, self._bias, self._model_root
         decay, trust, limit, follow = p.bias_decay, p.root_trust, p.max_correction, p.root_follow
-        hold, step_limit = (p.root_hold if self.ins is None else p.ins_root_hold), p.max_foot_step
+        # the hold on the root's path: root_hold, ins_root_hold where the INS guides it, blended by its weight
+        holds = (p.root_hold + np.asarray(guided, np.float64) * (p.ins_root_hold - p.root_hold)).tolist()
+        step_limit = p.max_foot_step
         feet = self._feet
         for f in range(n):
             m = mroot[f]
@@ -417,6 +423,7 @@ class ContactStage:
             # follow the feet smoothly: the model's relative feet jitter, and the legs take up the rest
             new_root = [free[i] + follow * (new_root[i] - free[i]) for i in range(3)]
             # and stay near the model's own horizontal path within a step too (the legs take up the rest)
+            hold = holds[f]
             new_root[0] += hold * (m[0] - new_root[0])
             new_root[2] += hold * (m[2] - new_root[2])
             # The body follows a planted foot only as fast as a body moves: a foot that the model

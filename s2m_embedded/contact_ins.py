@@ -54,6 +54,7 @@ class InsParams:
     min_agreement: float = 0.8  # INS vs frame world acceleration, normalised correlation (shared walks: 0.9996)
     yaw_window_s: float = 10.0
     ease_frames: int = 4
+    smooth_s: float = 0.7  # the body's step: the feet's mean step averaged over about one step (Hann window)
 
 
 @dataclass
@@ -181,9 +182,36 @@ def ins_track(report: GaitReport, frame_t: np.ndarray, frame_features: np.ndarra
     for s in segments:  # nothing is integrated across a clock gap
         if 0 <= s < F:
             both[s] = False
-    return InsTrack(step=(0.5 * (steps[0] + steps[1])).astype(np.float64), weight=_eased(both, p.ease_frames),
+    weight = _eased(both, p.ease_frames)
+    step = _smoothed(np.where(both[:, None], 0.5 * (steps[0] + steps[1]), 0.0), both, p.smooth_s)
+    step = np.where(weight[:, None] > 0, step, 0.0)  # an untaken step says nothing
+    return InsTrack(step=step, weight=weight,
                     distance_m=float(report.walking_distance_m), strides=strides, rejected=rejected,
                     yaw_deg=yaw_deg, agreement=agreement)
+
+
+def _smoothed(step: np.ndarray, on: np.ndarray, seconds: float) -> np.ndarray:
+    """[F, 2] steps averaged over a Hann window of `seconds` within each run of covered frames (a
+    run's own steps only, its total kept): the feet move in turns, the body between them steadily."""
+    n = int(round(seconds * 30.0))
+    if n < 3:
+        return step
+    w = np.hanning(n + 2)[1:-1]
+    w /= w.sum()
+    out = step.copy()
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], on.astype(np.int8), [0]])))
+    for a, b in zip(edges[::2], edges[1::2]):
+        seg = step[a:b]
+        if b - a < 3:
+            continue
+        # spread each step over its neighbourhood, folding what falls outside the run back into it
+        full = np.stack([np.convolve(seg[:, i], w, "full") for i in range(2)], -1)
+        h = (len(w) - 1) // 2
+        body = full[h:h + (b - a)].copy()
+        body[0] += full[:h].sum(0)
+        body[-1] += full[h + (b - a):].sum(0)
+        out[a:b] = body
+    return out
 
 
 def _eased(on: np.ndarray, ease_frames: int) -> np.ndarray:

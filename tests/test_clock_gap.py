@@ -11,7 +11,7 @@ import threading
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Callable, List, Tuple
+from typing import Callable, List, Optional, Tuple
 
 import numpy as np
 import pytest
@@ -349,9 +349,16 @@ def _poses(path: Path) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         return npz["global_joints"], npz["root"], npz["insole"], npz["flags"]
 
 
-def _replay_alone(tiny: Path, tmp_path: Path, insole: np.ndarray, name: str) -> Tuple[np.ndarray, np.ndarray]:
+def _ins_guide(path: Path) -> dict:
+    """The contact stage's INS guide a pose .npz carries (none from a live session)."""
+    with np.load(path) as npz:
+        return {k: npz[k] for k in ("ins_step", "ins_weight") if k in npz}
+
+
+def _replay_alone(tiny: Path, tmp_path: Path, insole: np.ndarray, name: str,
+                  guide: Optional[dict] = None) -> Tuple[np.ndarray, np.ndarray]:
     src = tmp_path / f"{name}.npz"
-    np.savez(src, insole=insole)
+    np.savez(src, insole=insole, **(guide or {}))
     out = tmp_path / f"{name}-poses.npz"
     proc = subprocess.run([*CLI, "replay", str(src), "--model", str(tiny), "--steps", "4", "-o", str(out),
                            "--threads", "1", "--quiet"], cwd=REPO, capture_output=True, text=True, timeout=300)
@@ -367,9 +374,10 @@ def check_segments_alone(tiny: Path, tmp_path: Path, out: Path) -> None:
     joints, root, insole, flags = _poses(out)
     cut = FRAMES // 2
     assert np.nonzero(flags & FLAG_INPUT_GAP)[0].tolist() == [cut]
-    first, _ = _replay_alone(tiny, tmp_path, insole[:cut], "first")
+    guide = _ins_guide(out)  # the INS steps of the frames go with them
+    first, _ = _replay_alone(tiny, tmp_path, insole[:cut], "first", {k: v[:cut] for k, v in guide.items()})
     assert np.array_equal(joints[:cut], first)
-    second, second_root = _replay_alone(tiny, tmp_path, insole[cut:], "second")
+    second, second_root = _replay_alone(tiny, tmp_path, insole[cut:], "second", {k: v[cut:] for k, v in guide.items()})
     shift = joints[cut:] - second
     assert np.abs(shift - shift[0]).max() < 1e-5 and abs(float(shift[0, 0, 1])) < 1e-6  # the same floor
     assert np.allclose(root[cut, [0, 2]] - second_root[0, [0, 2]], root[cut - 1, [0, 2]], atol=1e-5)
