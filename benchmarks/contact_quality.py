@@ -6,16 +6,21 @@
 1. Held-out synthetic clips (the `s2m demo` walk, seed 1, then random schedules from --first-seed;
    plain integer seeds the training never used): the model's raw output, the offline stage, the live
    stage (50-frame chunks, reference forces from what it has seen) and the stage on device-rate
-   (100 Hz) loads, against the ground truth: skate in stance (median horizontal ankle speed over the
+   (100 Hz) loads, and the offline stage whose root the insoles' own INS guides (`--contact ins`,
+   contact_ins.py, on the clip's device stream), against the ground truth: skate in stance (median
+   horizontal ankle speed over the
    frames whose foot force exceeds 15 % of its 95th percentile), contact agreement (stance frames whose
    foot is low and slow), MPJPE, MPJPE_legs, MPJVE_legs, MRPE, the worst per-frame foot jump within 3
-   frames of a stance transition (and the ground truth's), the largest bone-length change.
+   frames of a stance transition (and the ground truth's), the largest bone-length change, the root's
+   error at the last frame.
 2. The stage's time against the 20-step reconstruction of the same clip, interleaved (rounds, medians).
 3. The shared real OpenGo walks (--recordings, replayed as `s2m replay` reads them): skate, contact
-   agreement, root path length and net displacement, raw and with the stage.
+   agreement, root path length and net displacement, raw, with the stage and with the INS-guided
+   stage, the root path against the insoles' own walking distance (firmware_bridge.gait_report).
 Prints each figure against the targets: skate <= 2 cm/s synthetic, <= 3 cm/s real; MPJPE_legs at most
 0.3 cm worse; MRPE lower; no transition jump above the ground truth's largest; bone lengths within
-1e-5 m; the stage <= 5 % of the reconstruction's time.
+1e-5 m; the stage <= 5 % of the reconstruction's time; with the INS: MRPE and final root error lower
+than the stage's alone, the real walks' root path within 15 % of the insoles' distance.
 """
 from __future__ import annotations
 
@@ -28,9 +33,12 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
+from firmware_bridge.gait_report import analyse, series_from_samples
 from s2m_embedded import contact
-from s2m_embedded.demo import default_model_path, demo_segments, held_out_clip
+from s2m_embedded.contact_ins import ins_track, track_from_series
+from s2m_embedded.demo import default_model_path, demo_segments, final_root_error, held_out_clip
 from s2m_embedded.inputs import load_input
+from s2m_embedded.insole_gait import load_series
 from s2m_embedded.metrics import compute_metrics
 from s2m_embedded.model import Model, load_model
 from s2m_embedded.sequence import Motion, reconstruct
@@ -40,6 +48,7 @@ SKATE_REAL_CM_S = 3.0
 LEGS_SLACK_CM = 0.3
 BONE_M = 1e-5
 TIME_SHARE = 0.05
+INS_DISTANCE = 0.15
 CHUNK = 50  # frames per live chunk: the Reconstructor's hop at the authors' window
 
 
@@ -80,15 +89,21 @@ def clip_row(model: Model, seed: int, seconds: float, steps: int, rounds: int, d
         stage_s.append(time.perf_counter() - t0)
     assert raw is not None and out is not None
     loads = contact.device_rate_loads(clip.insole_100, clip.frame_to_sample, clip.device_hz / clip.fps)
+    t0 = time.perf_counter()
+    track = track_from_series(series_from_samples(clip.samples()), clip.t, clip.insole)
+    fused = contact.apply_contact(raw, clip.insole, ins=track)
+    ins_s = time.perf_counter() - t0
     variants = {"raw": raw, "stage": out, "live": live(raw, clip.insole),
-                "device": contact.apply_contact(raw, clip.insole, loads=loads)}
+                "device": contact.apply_contact(raw, clip.insole, loads=loads), "ins": fused}
     row: Dict[str, object] = {"seed": seed, "walk": "demo" if demo_walk else "random",
                               "recon_s": float(np.median(recon_s)), "stage_s": float(np.median(stage_s)),
+                              "ins_s": ins_s, "ins_coverage": track.coverage,
                               "truth": consistency(truth, clip.insole)}
     for name, m in variants.items():
         fig = consistency(m.global_joints, clip.insole)
         fig.update(compute_metrics(m.global_joints, truth, clip.fps))
         fig["bone_m"] = contact.bone_length_error(raw.global_joints, m.global_joints)
+        fig["final_m"] = final_root_error(m.global_joints, truth)
         row[name] = fig
     return row
 
@@ -97,8 +112,13 @@ def real_row(model: Model, path: Path, steps: int) -> Dict[str, object]:
     data = load_input(path)
     insole = data.frames.features
     raw = reconstruct(model, insole, steps=steps, seed=0)
-    row: Dict[str, object] = {"file": path.name, "frames": len(insole), "seconds": len(insole) / 30.0}
-    for name, m in (("raw", raw), ("stage", contact.apply_contact(raw, insole)), ("live", live(raw, insole))):
+    report = analyse(load_series(path))  # the insoles' own gait report: distance and INS tracks
+    track = ins_track(report, data.frames.t_s, insole)
+    row: Dict[str, object] = {"file": path.name, "frames": len(insole), "seconds": len(insole) / 30.0,
+                              "insoles_m": float(report.walking_distance_m), "ins_coverage": track.coverage,
+                              "ins_strides": f"{track.strides - track.rejected}/{track.strides}"}
+    for name, m in (("raw", raw), ("stage", contact.apply_contact(raw, insole)), ("live", live(raw, insole)),
+                    ("ins", contact.apply_contact(raw, insole, ins=track))):
         fig = consistency(m.global_joints, insole)
         fig.update(path_figures(m.global_joints))
         fig["bone_m"] = contact.bone_length_error(raw.global_joints, m.global_joints)
@@ -117,17 +137,17 @@ def fmt(fig: Dict[str, float], keys: Sequence[str]) -> str:
 def summarize(clips: List[Dict[str, object]], reals: List[Dict[str, object]]) -> List[str]:
     lines = []
     keys = ("skate", "agreement", "jump", "MPJPE", "MPJPE_legs", "MPJVE_legs", "MRPE")
-    for name in ("raw", "stage", "live", "device"):
-        mean = {k: float(np.mean([c[name][k] for c in clips])) for k in keys}  # type: ignore[index]
-        lines.append(f"synthetic mean, {name:6s}: " + fmt(mean, keys))
+    for name in ("raw", "stage", "live", "device", "ins"):
+        mean = {k: float(np.mean([c[name][k] for c in clips])) for k in keys + ("final_m",)}  # type: ignore[index]
+        lines.append(f"synthetic mean, {name:6s}: " + fmt(mean, keys + ("final_m",)))
     truth_jump = [c["truth"]["jump"] for c in clips]  # type: ignore[index]
     lines.append(f"synthetic mean, truth : skate {np.mean([c['truth']['skate'] for c in clips]):.2f} "  # type: ignore[index]
                  f"agreement {np.mean([c['truth']['agreement'] for c in clips]):.2f} "  # type: ignore[index]
                  f"jump {np.mean(truth_jump):.2f}")
     for r in reals:
         lines.append(f"real {r['file']} ({r['seconds']:.1f} s): " + " | ".join(
-            f"{name} " + fmt(r[name], ("skate", "agreement", "path_m", "net_m"))  # type: ignore[arg-type]
-            for name in ("raw", "stage", "live")))
+            f"{name} " + fmt(r[name], ("skate", "agreement", "jump", "path_m", "net_m"))  # type: ignore[arg-type]
+            for name in ("raw", "stage", "live", "ins")) + f" | insoles {r['insoles_m']:.2f} m")
     worst_skate = max(c["stage"]["skate"] for c in clips)  # type: ignore[index]
     lines.append(f"{verdict(worst_skate <= SKATE_SYNTH_CM_S)} skate in stance, synthetic: worst clip "
                  f"{worst_skate:.2f} cm/s with the stage (raw mean "
@@ -151,6 +171,26 @@ def summarize(clips: List[Dict[str, object]], reals: List[Dict[str, object]]) ->
                  f"{max(truth_jump):.2f}; clips above it: {len(over)} with the stage, {raw_over} raw")
     bone = max(max(c[n]["bone_m"] for n in ("stage", "live", "device")) for c in clips)  # type: ignore[index]
     lines.append(f"{verdict(bone <= BONE_M)} bone lengths: largest change {bone:.2e} m (target <= {BONE_M:g})")
+    ins_mrpe = float(np.mean([c["ins"]["MRPE"] for c in clips]))  # type: ignore[index]
+    lines.append(f"{verdict(ins_mrpe < mrpe)} MRPE {ins_mrpe:.2f} cm with the INS-guided stage, {mrpe:.2f} with the "
+                 f"stage alone, {mrpe_raw:.2f} raw (target lower than the stage's)")
+    fin = {n: float(np.mean([c[n]["final_m"] for c in clips])) for n in ("raw", "stage", "ins")}  # type: ignore[index]
+    lines.append(f"{verdict(fin['ins'] < fin['stage'])} final root error {fin['ins']:.3f} m with the INS, "
+                 f"{fin['stage']:.3f} stage alone, {fin['raw']:.3f} raw (target lower than the stage's)")
+    legs_ins = float(np.mean([c["ins"]["MPJPE_legs"] - c["raw"]["MPJPE_legs"] for c in clips]))  # type: ignore[index]
+    over_ins = sum(1 for c in clips if c["ins"]["jump"] > max(truth_jump))  # type: ignore[index]
+    lines.append(f"{verdict(legs_ins <= LEGS_SLACK_CM)} MPJPE_legs {legs_ins:+.2f} cm with the INS-guided stage; "
+                 f"transition jumps: worst {max(c['ins']['jump'] for c in clips):.2f} cm, "  # type: ignore[index]
+                 f"clips above the ground truth's largest: {over_ins}")
+    for r in reals:
+        ratio = r["ins"]["path_m"] / r["insoles_m"]  # type: ignore[index,operator]
+        lines.append(f"{verdict(abs(ratio - 1) <= INS_DISTANCE)} {r['file']}: root path {r['ins']['path_m']:.2f} m "  # type: ignore[index]
+                     f"with the INS ({100 * (ratio - 1):+.1f} %), {r['stage']['path_m']:.2f} m stage alone, "  # type: ignore[index]
+                     f"insoles {r['insoles_m']:.2f} m (target within {100 * INS_DISTANCE:.0f} %); skate "
+                     f"{r['ins']['skate']:.2f} cm/s (target <= {SKATE_REAL_CM_S}), strides trusted {r['ins_strides']}")  # type: ignore[index]
+    ins_share = float(np.median([c["ins_s"] / c["recon_s"] for c in clips]))
+    lines.append(f"INS guide + stage: median {1000 * float(np.median([c['ins_s'] for c in clips])):.0f} ms per clip = "
+                 f"{100 * ins_share:.1f} % of a reconstruction (one pass, not interleaved)")
     share = float(np.median([c["stage_s"] / c["recon_s"] for c in clips]))
     stage_ms = 1000 * float(np.median([c["stage_s"] for c in clips]))
     lines.append(f"{verdict(share <= TIME_SHARE)} stage time: median {stage_ms:.0f} ms per clip = "
@@ -180,7 +220,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         row = clip_row(model, seed, args.seconds, args.steps, max(1, args.rounds), demo_walk=(i == 0))
         clips.append(row)
         print(f"  seed {seed} ({row['walk']}): raw {fmt(row['raw'], ('skate', 'MPJPE_legs', 'MRPE', 'jump'))} | "
-              f"stage {fmt(row['stage'], ('skate', 'MPJPE_legs', 'MRPE', 'jump'))} | truth jump "
+              f"stage {fmt(row['stage'], ('skate', 'MPJPE_legs', 'MRPE', 'jump'))} | "
+              f"ins {fmt(row['ins'], ('skate', 'MPJPE_legs', 'MRPE', 'jump', 'final_m'))} | truth jump "
               f"{row['truth']['jump']:.2f} | {1000 * row['stage_s']:.0f} ms vs {row['recon_s']:.2f} s", flush=True)
     reals = []
     folder = Path(args.recordings)
@@ -189,7 +230,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             continue
         reals.append(real_row(model, path, args.steps))
         print(f"  {path.name}: raw {fmt(reals[-1]['raw'], ('skate', 'path_m'))} | stage "
-              f"{fmt(reals[-1]['stage'], ('skate', 'path_m'))}", flush=True)
+              f"{fmt(reals[-1]['stage'], ('skate', 'path_m'))} | ins {fmt(reals[-1]['ins'], ('skate', 'path_m'))} | "
+              f"insoles {reals[-1]['insoles_m']:.2f} m", flush=True)
     if not reals:
         print(f"  (no real walks: {folder} has no OpenGo .txt files)")
     lines = summarize(clips, reals)

@@ -7,9 +7,10 @@ RECORDING is an OpenGo text export, an `s2m run --record` file or an `.npz` with
 (metrics.py). The output format follows each `-o` file's extension (outputs.py). Windows are
 reconstructed one at a time by the streaming `Reconstructor` (replay.py: the same numbers as
 `s2m run` on the same frames), which lets a progress bar run on stderr; the contact stage
-(contact.py) plants the feet on each window's poses unless `--contact off`. The summary (frames,
-duration, steps, speed, skate in stance and contact agreement with and without the stage) ends on
-stderr.
+(contact.py) plants the feet on each window's poses unless `--contact off` (by default, `ins`, its
+root moved by the insoles' own INS where the recording has device-rate samples, contact_ins.py). The
+summary (frames, duration, steps, speed, skate in stance and contact agreement with and without the
+stage, how much of the INS was used) ends on stderr.
 
 Stopping. SIGINT or SIGTERM while reconstructing ends the replay at once: nothing is written (the
 output files are written whole at the end, so none is left that looks complete; a --ring is

@@ -20,6 +20,10 @@ only), flat foot (both) and push-off (toes only) are told apart. From that:
   with no foot locked it follows the model's displacement plus the last correction velocity,
   decaying, so there is never a jump. Root height comes from the planted leg, which puts the floor
   at y = 0 whatever height the Motion's root had.
+- the insoles' own INS (`ins`, contact_ins.py): where it is trusted, the horizontal steps of the
+  path the root follows, is held to (`ins_root_hold`) and places new anchors under are the INS's
+  measured body steps instead of the Motion's, blended by the INS's eased weight; where its weight
+  is 0 the stage is exactly the one without it.
 - legs: the locked ankle is moved onto its target by analytic two-bone IK (hip-knee-ankle, the knee
   keeps its hinge, thigh and shin keep their lengths); a loaded ball turns the foot bone onto its
   anchor, keeping its length. Hips, spine, arms and head only move with the root.
