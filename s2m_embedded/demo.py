@@ -25,7 +25,7 @@ from firmware_bridge.gait_report import series_from_samples
 from .atomic import atomic_file
 from .bvh import write_bvh
 from .contact import apply_contact, consistency
-from .contact_ins import track_from_series
+from .contact_ins import InsTrack, track_from_series
 from .errors import S2MError
 from .floor import FloorPlacement
 from .metrics import compute_metrics, mpjpe, mpjpe_legs
@@ -119,6 +119,7 @@ class DemoResult:
     raw_metrics: Optional[Dict[str, float]] = None
     seconds_contact: float = 0.0
     consistency: Dict[str, Dict[str, float]] = field(default_factory=dict)
+    ins: Optional[InsTrack] = None  # the INS guide of the contact stage, when it ran with one
 
 
 def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: Optional[int] = None, seed: int = 0,
@@ -139,10 +140,10 @@ def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: Optional[int
     truth = clip.joints
     base = mean_pose_baseline(model, truth)
     raw_metrics, staged_s, checks = None, 0.0, {}
+    ins: Optional[InsTrack] = None
     if mode != "off":
         raw = motion
         started = time.perf_counter()
-        ins = None
         if mode == "ins":
             try:
                 ins = track_from_series(series_from_samples(clip.samples()), clip.t, clip.insole)
@@ -161,6 +162,7 @@ def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: Optional[int
         baseline={"MPJPE": mpjpe(base, truth), "MPJPE_legs": mpjpe_legs(base, truth)},
         travelled_m=path_length(truth), root_error_m=final_root_error(motion.global_joints, truth),
         seconds_reconstructing=took, raw_metrics=raw_metrics, seconds_contact=staged_s, consistency=checks,
+        ins=ins,
     )
 
 
@@ -174,7 +176,8 @@ def write_files(result: DemoResult, out_dir: PathLike, model: Model) -> List[Pat
     write_bvh(paths[0], motion.global_joints, fps=motion.fps, floor_median=True)
     write_bvh(paths[1], clip.joints, fps=clip.fps)
     config = {"model": str(model.path), "source": "s2m demo (synthetic, held out)", **motion.info}
-    arrays = npz_arrays(motion, config=config, insole=clip.insole, metrics=result.metrics)
+    guide = {} if result.ins is None else {"ins_step": result.ins.step, "ins_weight": result.ins.weight}
+    arrays = npz_arrays(motion, config=config, insole=clip.insole, metrics=result.metrics, extra=guide)
     arrays["joints"] = np.asarray(clip.joints, np.float32)
     with atomic_file(paths[2], "wb") as f:
         np.savez(f, **arrays)

@@ -210,3 +210,16 @@ def test_a_session_file_gets_the_guide_of_its_own_samples(jog, tmp_path: Path) -
     assert min(track.agreement.values()) > 0.99 and track.coverage > 0.85
     travelled = path_length(clip.joints)
     assert abs(float(np.linalg.norm(track.step, axis=1).sum()) - travelled) < 0.05 * travelled
+
+
+def test_the_demo_uses_the_ins_and_its_npz_replays_with_the_guide(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    result = _s2m("demo", "-o", str(out), "--steps", "2", "--seconds", "8", "--threads", "1")
+    assert result.returncode == 0, result.stderr
+    with np.load(out / "demo.npz") as npz:
+        assert json.loads(str(npz["config"]))["contact"] == "ins"
+        assert npz["ins_weight"].max() == 1.0 and npz["ins_step"].shape == (240, 2)
+    again = _s2m("replay", str(out / "demo.npz"), "--steps", "2", "--threads", "1", "--quiet",
+                 "-o", str(tmp_path / "again.npz"))
+    assert again.returncode == 0, again.stderr
+    assert "INS fused (the recording's own INS guide)" in again.stderr
