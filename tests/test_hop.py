@@ -205,7 +205,9 @@ def test_run_with_a_hop_replays_to_the_same_poses(small, tmp_path: Path) -> None
     assert run.returncode == 0, run.stderr
     assert "hop 2" in run.stderr and "frame-to-pose latency" in run.stderr, run.stderr
     assert "Hop: 2" in record.read_text(encoding="utf-8")
-    replay = subprocess.run([*CLI, "replay", str(record), "--quiet", "-o", str(tmp_path / "replay.npz")],
+    # live has no INS track to guide the contact stage's root: the replay that matches it is --contact on
+    replay = subprocess.run([*CLI, "replay", str(record), "--quiet", "--contact", "on",
+                             "-o", str(tmp_path / "replay.npz")],
                             capture_output=True, text=True, timeout=120)
     assert replay.returncode == 0, replay.stderr
     a, b = np.load(live), np.load(tmp_path / "replay.npz")

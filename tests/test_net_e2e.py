@@ -95,8 +95,9 @@ def test_udp_stream_to_ring_and_tail_gives_the_replayed_frames(recordings_dir: P
     assert "· bad input: " in text.split("stopped (")[0]  # and on the status lines while it ran
 
     replay_npz = tmp_path / "replay.npz"
-    replay = subprocess.run([*CLI, "replay", str(recordings_dir / FAST), "--steps", "2", "--quiet", "-o",
-                             str(replay_npz)], capture_output=True, text=True, timeout=120, cwd=REPO)
+    # live has no INS track to guide the contact stage's root: the replay that matches it is --contact on
+    replay = subprocess.run([*CLI, "replay", str(recordings_dir / FAST), "--steps", "2", "--quiet", "--contact", "on",
+                             "-o", str(replay_npz)], capture_output=True, text=True, timeout=120, cwd=REPO)
     assert replay.returncode == 0, replay.stderr
     with np.load(replay_npz) as r, np.load(live) as lv:
         assert len(r["t"]) == len(load_input(recordings_dir / FAST).frames) >= 284  # every frame of the export

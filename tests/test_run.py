@@ -169,7 +169,8 @@ def test_live_session_to_ring_and_files_stops_cleanly_on_sigterm(bundles: dict, 
     # the recording replays to the same frames, and (same model, steps, seed from its header) poses
     lines = record.read_text(encoding="utf-8").splitlines()
     assert lines[0] == "# s2m session: 1" and lines[-1].startswith("# End: complete")
-    replay = subprocess.run([*CLI, "replay", str(record), "-o", str(tmp_path / "replay.npz")],
+    # live has no INS track to guide the contact stage's root: the replay that matches it is --contact on
+    replay = subprocess.run([*CLI, "replay", str(record), "--contact", "on", "-o", str(tmp_path / "replay.npz")],
                             capture_output=True, text=True, timeout=60)
     assert replay.returncode == 0, replay.stderr
     again = np.load(tmp_path / "replay.npz")
