@@ -182,8 +182,13 @@ def test_train_demo_writes_the_authors_layout_and_a_bundle(tmp_path):
         assert (out / name).is_file()
     ref = load_model_dir(out)  # strict keys and shapes, normalizer id == every checkpoint's
     assert ref.config["p_uncond"] == 0.2 and ref.dims.d == 16
-    # the normalizer is the z-score of the training clips (seed split: dataset_seed(seed, i))
-    poses = np.concatenate([synthetic.make_clip(4.0, synthetic.dataset_seed(9, i)).poses66 for i in range(2)])
+    # the normalizer is the z-score of the training clips (seed split: dataset_seed(seed, i)), read
+    # through the replay's own frame pipeline
+    from weights_tools.train_demo import training_clip
+    clips = [training_clip(4.0, 9, i) for i in range(2)]
+    poses = np.concatenate([c.poses66 for c in clips])
+    insole = np.concatenate([c.insole for c in clips])
+    np.testing.assert_allclose(ref.normalizer.insoles_mean.numpy(), insole.mean(0), atol=1e-4, rtol=1e-5)
     std = poses.std(0)
     np.testing.assert_allclose(ref.normalizer.poses_mean.numpy(), poses.mean(0), atol=1e-5)
     np.testing.assert_allclose(ref.normalizer.poses_std.numpy(), np.where(std < 1e-6, 1.0, std), rtol=1e-4,

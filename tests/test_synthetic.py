@@ -354,3 +354,41 @@ def test_make_dataset_windows_training_clips():
     assert len(dense) == 21
     with pytest.raises(BridgeError, match="window"):
         make_dataset(1, 2.0, seed=0)
+
+
+# ----------------------------------------------------------------------------- as a recording reads it
+
+
+def test_recorded_frames_are_what_a_replay_of_the_samples_gives():
+    from firmware_bridge.frames import stream_frames
+    from firmware_bridge.synthetic import as_recorded, recorded_frames
+
+    clip = make_clip(20.0, seed=21, stand_first_s=2.0)
+    rec = recorded_frames(clip)
+    replayed = stream_frames(clip.samples())
+    assert np.array_equal(rec.insole, replayed.features)  # the very frames `s2m replay` would make
+    # The truth is turned about +Y only: bones, heights and speeds stay; the turn is what aligns the
+    # clip's world-frame foot acceleration with the pipeline's (calibrated heading).
+    n = len(clip.t)
+    for child, parent in enumerate(gait.PARENTS):
+        if parent >= 0:
+            la = np.linalg.norm(clip.joints[:, child] - clip.joints[:, parent], axis=-1)
+            lb = np.linalg.norm(rec.joints[:, child] - rec.joints[:, parent], axis=-1)
+            assert np.abs(la - lb).max() < 1e-4
+    np.testing.assert_allclose(rec.joints[:, :, 1], clip.joints[:, :, 1], atol=1e-4)
+    disp = clip.poses66[:, :3]
+    np.testing.assert_allclose(np.linalg.norm(rec.poses66[:, [0, 2]], axis=1), np.linalg.norm(disp[:, [0, 2]], axis=1),
+                               atol=1e-5)
+    c, s = np.cos(rec.yaw)[:, None], np.sin(rec.yaw)[:, None]
+    for side in SIDES:
+        truth = clip.insole[:, ACC[side]].astype(np.float64)
+        x, y, z = truth[:, :1], truth[:, 1:2], truth[:, 2:]
+        turned = np.concatenate([c * x + s * z, y, c * z - s * x], 1)
+        path = rec.insole[:, ACC[side]]
+        assert np.abs(path - turned)[:, [0, 2]].mean() < 0.5 * np.abs(path - truth)[:, [0, 2]].mean()
+    assert len(rec.insole) == n
+    full = as_recorded(clip)
+    assert np.array_equal(full.insole, rec.insole) and np.array_equal(full.joints, rec.joints)
+    np.testing.assert_allclose(full.joints_100[clip.frame_to_sample], full.joints, atol=0.03)
+    assert np.array_equal(full.insole_100_imu_frame, clip.insole_100_imu_frame)  # the device's own readings
+

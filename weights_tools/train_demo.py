@@ -18,6 +18,12 @@ The authors' recipe (docs/authors-model.md §4), on synthetic clips (firmware_br
   config's clip_grad_value; torch and batch sampling seeded by --seed; `--bf16` runs the matrix
   products in bfloat16 autocast (weights, optimiser and losses stay float32).
 
+Training inputs are what a replay of the clip's recording gives: `training_clip` makes the clip
+(standing 1.5-4 s first, as a wearer does while the insoles calibrate; in-shoe residual pressure
+in half of them) and reads its device samples through the replay's own frame pipeline
+(`synthetic.recorded_frames` -> firmware_bridge.frames.stream_frames: orientation filter,
+calibration, 30 Hz resampling); the ground truth is turned into that pipeline's calibrated heading.
+
 Seed split: training clip i is `make_clip(clip_seconds, synthetic.dataset_seed(seed, i))`, a
 3-word seed that no plain integer seed below 2**32 equals; the demo and every held-out
 measurement use plain integer seeds (s2m_embedded.demo), so they never see a training clip.
@@ -32,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing
 import sys
 import time
 from dataclasses import dataclass
@@ -64,6 +71,7 @@ WARMUP_STEPS = 100
 FINAL_LR_FRACTION = 0.1
 MIN_STD = 1e-6
 SAVE_RESERVE_S = 30.0
+PAUSE_S = 5.0
 STAGE_SEED_STRIDE = 7919
 
 
@@ -76,17 +84,66 @@ class TrainingData:
     joints: np.ndarray
 
 
-def make_training_data(n_clips: int, clip_seconds: float, seed: int, log: Optional[TextIO] = None) -> TrainingData:
-    """n_clips synthetic clips from the training seeds (module docstring: seed split)."""
+def training_clip(clip_seconds: float, seed: int, index: int) -> synthetic.RecordedClip:
+    """Training clip `index`: a person who first stands still (the insoles calibrate), with or
+    without in-shoe residual pressure, read through the replay's own frame pipeline."""
+    dataset = synthetic.dataset_seed(seed, index)
+    rng = np.random.default_rng((*dataset, 1))
+    stand = min(float(rng.uniform(1.5, 4.0)), 0.5 * clip_seconds)
+    clip = synthetic.make_clip(clip_seconds, dataset, stand_first_s=stand,
+                               residual_pressure=bool(rng.random() < 0.5))
+    return synthetic.recorded_frames(clip)
+
+
+def _training_clip(job: tuple) -> synthetic.RecordedClip:
+    return training_clip(*job)
+
+
+def make_training_data(n_clips: int, clip_seconds: float, seed: int, log: Optional[TextIO] = None,
+                       jobs: int = 1) -> TrainingData:
+    """n_clips synthetic clips from the training seeds (module docstring: seed split), `jobs` processes."""
     insole, poses, joints = [], [], []
-    for i in range(n_clips):
-        clip = synthetic.make_clip(clip_seconds, synthetic.dataset_seed(seed, i))
-        insole.append(clip.insole)
-        poses.append(clip.poses66)
-        joints.append(clip.joints)
-        if log is not None and (i + 1) % 25 == 0:
-            print(f"clips {i + 1}/{n_clips}", file=log, flush=True)
+    work = [(clip_seconds, seed, i) for i in range(n_clips)]
+    with multiprocessing.get_context("spawn").Pool(jobs) if jobs > 1 else _Serial() as pool:
+        for i, clip in enumerate(pool.imap(_training_clip, work)):
+            insole.append(clip.insole)
+            poses.append(clip.poses66)
+            joints.append(clip.joints)
+            if log is not None and (i + 1) % 25 == 0:
+                print(f"clips {i + 1}/{n_clips}", file=log, flush=True)
     return TrainingData(np.stack(insole), np.stack(poses), np.stack(joints))
+
+
+class _Serial:
+    def __enter__(self) -> _Serial:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def imap(self, fn, work):  # type: ignore[no-untyped-def]
+        return map(fn, work)
+
+
+def cached_training_data(args: argparse.Namespace, log: Optional[TextIO] = None) -> TrainingData:
+    """make_training_data, or the arrays an earlier run saved with the same --data-cache, --seed,
+    --clips and --clip-seconds (a continued run then gets the same data, and the same normalizer,
+    without making the clips again)."""
+    key = {"seed": args.seed, "clips": args.clips, "clip_seconds": args.clip_seconds}
+    path = Path(args.data_cache) if args.data_cache else None
+    if path is not None and path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            if json.loads(str(z["key"])) == key:
+                print(f"data: {path} (cached)", file=log or sys.stdout, flush=True)
+                return TrainingData(z["insole"], z["poses"], z["joints"])
+        raise WeightsError(f"{path}: cached for other data than --seed {args.seed} --clips {args.clips} "
+                           f"--clip-seconds {args.clip_seconds}; pass another --data-cache")
+    data = make_training_data(args.clips, args.clip_seconds, args.seed, log, args.data_jobs)
+    if path is not None:
+        tmp = path.with_name(path.name + ".part.npz")
+        np.savez(tmp, key=json.dumps(key), insole=data.insole, poses=data.poses, joints=data.joints)
+        tmp.replace(path)
+    return data
 
 
 # ---------------------------------------------------------------------------------- normalizer
@@ -208,7 +265,8 @@ def save_model_dir(models: RefModels, stats: Dict[str, torch.Tensor], out: Path)
 
 def data_keys(clips: int, clip_seconds: float, seed: int) -> Dict[str, str]:
     """The config's data keys, naming the synthetic clips instead of the authors' UnderPressure files."""
-    train = f"synthetic: {clips} clips x {clip_seconds} s, make_clip(..., dataset_seed({seed}, i))"
+    train = (f"synthetic: {clips} clips x {clip_seconds} s, train_demo.training_clip(..., {seed}, i): "
+             f"make_clip(..., dataset_seed({seed}, i)) read by the replay's frame pipeline")
     held_out = "synthetic, held out: plain integer seeds (s2m_embedded.demo)"
     return {"train_data": train, "prior_train_data": train, "val_data": held_out, "prior_val_data": held_out,
             "test_data": held_out, "prior_test_data": held_out}
@@ -241,7 +299,7 @@ def train(args: argparse.Namespace, log: TextIO) -> Dict[str, object]:
     out.mkdir(parents=True, exist_ok=True)
     (out / "train_log.jsonl").write_text("")
     started = time.monotonic()
-    data = make_training_data(args.clips, args.clip_seconds, args.seed, log)
+    data = cached_training_data(args, log)
     stats = normalizer_stats(data)
     print(f"data: {args.clips} clips x {args.clip_seconds} s in {time.monotonic() - started:.0f} s",
           file=log, flush=True)
@@ -270,16 +328,29 @@ def train(args: argparse.Namespace, log: TextIO) -> Dict[str, object]:
     clip_value = float(config["clip_grad_value"])
 
     train_start = time.monotonic()
-    # --minutes bounds the whole run: data, optimisation, and a reserve for saving and converting
+    # --minutes bounds the whole run: data, optimisation, and a reserve for saving and converting.
+    # Time the process spends stopped (SIGSTOP while something else is measured) does not count:
+    # a step that took over PAUSE_S is counted as one typical step. --deadline (wall clock, Unix
+    # time) ends the run whatever the budget says, and the lr schedule follows whichever is nearer.
     budget_s = max(1.0, args.minutes * 60.0 - SAVE_RESERVE_S - (train_start - started))
+    deadline = args.deadline - SAVE_RESERVE_S if args.deadline else None
+    wall_start = time.time()
     history: List[Dict[str, float]] = []
     running = np.zeros(3)
     step = 0
+    elapsed = 0.0
+    last = time.monotonic()
     while step < args.steps:
-        elapsed = time.monotonic() - train_start
-        if elapsed > budget_s:
+        now = time.monotonic()
+        dt = now - last
+        last = now
+        elapsed += dt if dt < PAUSE_S else elapsed / max(step, 1)
+        progress = elapsed / budget_s
+        if deadline is not None:
+            progress = max(progress, (time.time() - wall_start) / max(deadline - wall_start, 1.0))
+        if progress >= 1.0:
             break
-        lr = learning_rate(args.lr, step, max(step / args.steps, elapsed / budget_s))
+        lr = learning_rate(args.lr, step, max(step / args.steps, progress))
         for opt in (opt_pose, opt_trans):
             for group in opt.param_groups:
                 group["lr"] = lr
@@ -301,7 +372,7 @@ def train(args: argparse.Namespace, log: TextIO) -> Dict[str, object]:
         if step % args.log_every == 0:
             mean = running / args.log_every
             running[:] = 0.0
-            row = {"step": step, "minutes": round((time.monotonic() - train_start) / 60, 2), "lr": lr,
+            row = {"step": step, "minutes": round(elapsed / 60, 2), "lr": lr,
                    "l1_x0": round(mean[0], 5), "trans_loss": round(mean[1], 5), "trans_mse": round(mean[2], 5)}
             history.append(row)
             print(json.dumps(row), file=log, flush=True)
@@ -335,6 +406,10 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--minutes", type=float, default=30.0, help="wall-clock cap on the whole run")
     p.add_argument("--steps", type=int, default=100000, help="optimiser steps (the lr schedule spans "
                    "whichever of --steps and --minutes ends first)")
+    p.add_argument("--deadline", type=float, default=0.0, help="Unix time by which the run ends (0: none)")
+    p.add_argument("--data-jobs", type=int, default=1, help="processes making the training clips")
+    p.add_argument("--data-cache", help=".npz keeping the training clips' arrays (made once, reused by a run "
+                   "with the same --seed, --clips, --clip-seconds)")
     p.add_argument("--seed", type=int, default=2200)
     p.add_argument("--clips", type=int, default=160, help="training clips")
     p.add_argument("--clip-seconds", type=float, default=60.0)

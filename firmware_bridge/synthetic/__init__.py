@@ -4,7 +4,20 @@
 returns what two insoles would have reported, with the poses that produced it.
 """
 from . import gait
-from .clips import CELL_AREA, DEVICE_HZ, MODEL_HZ, SyntheticClip, dataset_seed, make_clip, make_dataset
+from .clips import (
+    CELL_AREA,
+    DEVICE_HZ,
+    MODEL_HZ,
+    RecordedClip,
+    SyntheticClip,
+    as_recorded,
+    dataset_seed,
+    make_clip,
+    make_dataset,
+    recorded_frames,
+)
 
-__all__ = ["CELL_AREA", "DEVICE_HZ", "MODEL_HZ", "SyntheticClip", "dataset_seed", "gait", "make_clip",
+__all__ = ["CELL_AREA", "DEVICE_HZ", "MODEL_HZ", "RecordedClip", "SyntheticClip", "recorded_frames",
+           "as_recorded",
+           "dataset_seed", "gait", "make_clip",
            "make_dataset"]

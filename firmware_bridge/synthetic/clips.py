@@ -24,7 +24,7 @@ Sensor model, per foot (facts read off the shared Moticon recordings):
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterator, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -329,3 +329,96 @@ def make_dataset(n_clips: int, duration_s: float, seed: int, *, window: int = 10
             insoles.append(clip.insole[start : start + window])
             poses.append(clip.poses66[start : start + window])
     return np.stack(insoles), np.stack(poses)
+
+
+@dataclass
+class RecordedClip:
+    """A clip as a real recording reaches the model: its device samples through the same frame
+    pipeline as `s2m replay` (firmware_bridge.frames.stream_frames: in-the-wild orientation filter,
+    calibration, 30 Hz resampling), with the ground truth turned into that pipeline's world frame."""
+
+    insole: np.ndarray  # [F, 50] float32 model frames, exactly what a replay of clip.samples() gives
+    poses66: np.ndarray  # [F, 66] float32 ground truth in the insoles' world frame
+    joints: np.ndarray  # [F, 22, 3] float32 ditto
+    yaw: np.ndarray  # [F] rad: the turn about +Y from the clip's frame to the insoles' (calibrated heading)
+
+
+def turn_about_vertical(v: np.ndarray, angle: float) -> np.ndarray:
+    """[..., 3] vectors turned by `angle` about +Y (x' = cos x + sin z, z' = cos z - sin x)."""
+    c, s = np.cos(angle), np.sin(angle)
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([c * x + s * z, y, c * z - s * x], -1)
+
+
+def recorded_frames(clip: SyntheticClip, gain: Optional[float] = None,
+                    calibration_s: Optional[float] = None) -> RecordedClip:
+    """Run clip.samples() through the replay's frame pipeline and align the ground truth with it.
+
+    The pipeline's world frame takes its heading from each insole at calibration, which the clip's
+    own world frame does not share: the heading offset is the least-squares turn from the clip's
+    world-frame foot acceleration to the pipeline's (both feet pooled), and the ground truth is
+    turned by it frame by frame, so poses and insole frames agree as they would for a recorded
+    person (root displacement and joints in the insoles' frame; the root height kept).
+    """
+    from ..frames import stream_frames
+    from ..imu_frame import DEFAULT_CALIBRATION_S, DEFAULT_GAIN
+
+    table = stream_frames(clip.samples(), DEFAULT_GAIN if gain is None else gain,
+                          DEFAULT_CALIBRATION_S if calibration_s is None else calibration_s)
+    n = len(clip.t)
+    if len(table) != n or not np.allclose(table.t_s, clip.t, atol=1e-6):
+        raise BridgeError(f"the frame pipeline gave {len(table)} frames for a clip of {n}: the clip's samples "
+                          "must be evenly spaced and complete")
+    # The calibrated heading drifts slowly (yaw is unobservable from gravity), so the offset is
+    # followed over time: least squares over a 10 s window, the whole clip's fit where the feet
+    # hardly accelerate (standing).
+    cross = np.zeros(n)
+    dot = np.zeros(n)
+    for lo in (ACC.start, FEATURES_PER_SIDE + ACC.start):
+        a = table.features[:, lo : lo + 3].astype(np.float64)
+        b = clip.insole[:, lo : lo + 3].astype(np.float64)
+        cross += a[:, 0] * b[:, 2] - a[:, 2] * b[:, 0]
+        dot += a[:, 0] * b[:, 0] + a[:, 2] * b[:, 2]
+    win = np.hanning(min(int(10 * MODEL_HZ), n - 1 - n % 2) + 1)  # odd, no longer than the clip
+    local_cross, local_dot = np.convolve(cross, win, "same"), np.convolve(dot, win, "same")
+    yaw = np.arctan2(local_cross + 1e-3 * cross.sum(), local_dot + 1e-3 * dot.sum())  # [F]
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    v = clip.poses66.reshape(n, 22, 3).astype(np.float64)
+    v = np.stack([c * v[..., 0] + s * v[..., 2], v[..., 1], c * v[..., 2] - s * v[..., 0]], -1)
+    poses = v.reshape(n, 66)
+    root = np.cumsum(v[:, 0], axis=0)
+    root[:, 1] = clip.joints[:, 0, 1]
+    joints = np.concatenate([root[:, None], root[:, None] + v[:, 1:]], 1)
+    return RecordedClip(table.features.astype(np.float32), poses.astype(np.float32), joints.astype(np.float32),
+                        yaw.astype(np.float32))
+
+
+def as_recorded(clip: SyntheticClip, gain: Optional[float] = None,
+                calibration_s: Optional[float] = None) -> SyntheticClip:
+    """The clip as a replay of its recording sees it: `insole` is the frame pipeline's output
+    (`recorded_frames`), and every ground-truth position (30 Hz and device-rate joints, IMU
+    positions and orientations, `poses66`) and the device-rate world-frame acceleration are turned
+    into the pipeline's calibrated heading. `insole_imu_frame` and `insole_100_imu_frame` are the
+    device's own readings and stay as they are."""
+    rec = recorded_frames(clip, gain, calibration_s)
+    yaw_100 = np.interp(clip.t_100, clip.t, rec.yaw.astype(np.float64))
+    c, s = np.cos(yaw_100), np.sin(yaw_100)
+    turn = np.array([[c, np.zeros_like(c), s], [np.zeros_like(c), np.ones_like(c), np.zeros_like(c)],
+                     [-s, np.zeros_like(c), c]]).transpose(2, 0, 1)  # [N, 3, 3], as turn_about_vertical
+    f32 = np.float32
+    world_100 = clip.insole_100.astype(np.float64).copy()
+    for lo in (ACC.start, FEATURES_PER_SIDE + ACC.start):
+        world_100[:, lo : lo + 3] = np.einsum("nij,nj->ni", turn, world_100[:, lo : lo + 3])
+    # Device-rate positions: the turned root path (interpolated) plus root-relative offsets turned.
+    old_root = clip.joints_100[:, :1].astype(np.float64)  # [N, 1, 3]
+    new_root = np.stack([np.interp(clip.t_100, clip.t, rec.joints[:, 0, k]) for k in range(3)], -1)[:, None]
+
+    def moved(points: np.ndarray) -> np.ndarray:  # [N, k, 3]
+        return (new_root + np.einsum("nij,nkj->nki", turn, points.astype(np.float64) - old_root)).astype(f32)
+
+    return replace(
+        clip,
+        joints=rec.joints, poses66=rec.poses66, insole=rec.insole,
+        joints_100=moved(clip.joints_100), insole_100=world_100.astype(f32), imu_pos_100=moved(clip.imu_pos_100),
+        imu_rot_100=np.einsum("nij,nkjl->nkil", turn, clip.imu_rot_100.astype(np.float64)).astype(f32),
+    )
