@@ -143,43 +143,49 @@ def main() -> int:
             print(f"  cluster overhead vs --jobs 2: {100 * over:+.1f} % of the corpus time (target <= "
                   f"{100 * TARGET_OVERHEAD:.0f} %) {'MET' if over <= TARGET_OVERHEAD else 'NOT MET'}")
 
-        short = work / "short"
-        short.mkdir()
-        first = write_session(short / "s0000.txt", 2.0, 7)
-        for i in range(1, args.short):
-            shutil.copyfile(first, short / f"s{i:04d}.txt")
-        tiny = random_bundle(work / "tiny.s2m.npz", model_config(hidden_dim=16, num_layers=1, transformer_n_heads=1,
-                                                                  transformer_d_ff=16, diffusion_T=2))
-        tiny_model = load_model(tiny, threads=1)
-        recs = sorted(short.glob("*.txt"))
-
-        plain_out = work / "plain"
-        plain_out.mkdir()
-
-        def plain() -> None:  # the same work as a batch task: the recording replayed, its .npz written
-            for rec in recs:
-                replay_recording(tiny_model, tiny, rec, [plain_out / f"{rec.stem}.npz"], options(1))
-
-        print(f"2. overhead per task: {args.short} recordings of 3.5 s, tiny random bundle, 1 step")
-        short_configs: Dict[str, Callable[[], Any]] = {
-            "plain loop": plain,
-            "batch, 1 worker": batch_runner(short, work, tiny, 1),
-            "batch --jobs 2": batch_runner(short, work, tiny, 1, jobs=2),
-        }
-        if cluster is not None:
-            short_configs["batch, 2-worker cluster"] = batch_runner(short, work, tiny, 1,
-                                                                    scheduler=cluster.scheduler_address)
-        smed = rounds_of(short_configs, args.rounds)
-        work_s = smed["plain loop"]
-        for name, t in smed.items():
-            workers = 1 if name in ("plain loop", "batch, 1 worker") else 2
-            per_task = (t - work_s / workers) / args.short * 1000
-            extra = "" if name == "plain loop" else f"  overhead {per_task:6.1f} ms/task"
-            print(f"  {name:<26} {t:7.2f} s  {t / args.short * 1000:6.1f} ms/recording{extra}")
+        if args.short > 0:
+            overhead_per_task(args, work, cluster)
     if cluster is not None:
         cluster.close()
     print("(the machine is shared with other agents' work: absolute figures move with its load)")
     return 0
+
+
+def overhead_per_task(args: argparse.Namespace, work: Path, cluster: Any) -> None:
+    """Part 2 of the module docstring (--short 0 leaves it out)."""
+    short = work / "short"
+    short.mkdir()
+    first = write_session(short / "s0000.txt", 2.0, 7)
+    for i in range(1, args.short):
+        shutil.copyfile(first, short / f"s{i:04d}.txt")
+    tiny = random_bundle(work / "tiny.s2m.npz", model_config(hidden_dim=16, num_layers=1, transformer_n_heads=1,
+                                                              transformer_d_ff=16, diffusion_T=2))
+    tiny_model = load_model(tiny, threads=1)
+    recs = sorted(short.glob("*.txt"))
+
+    plain_out = work / "plain"
+    plain_out.mkdir()
+
+    def plain() -> None:  # the same work as a batch task: the recording replayed, its .npz written
+        for rec in recs:
+            replay_recording(tiny_model, tiny, rec, [plain_out / f"{rec.stem}.npz"], options(1))
+
+    print(f"2. overhead per task: {args.short} recordings of 3.5 s, tiny random bundle, 1 step")
+    short_configs: Dict[str, Callable[[], Any]] = {
+        "plain loop": plain,
+        "batch, 1 worker": batch_runner(short, work, tiny, 1),
+        "batch --jobs 2": batch_runner(short, work, tiny, 1, jobs=2),
+    }
+    if cluster is not None:
+        short_configs["batch, 2-worker cluster"] = batch_runner(short, work, tiny, 1,
+                                                                scheduler=cluster.scheduler_address)
+    smed = rounds_of(short_configs, args.rounds)
+    work_s = smed["plain loop"]
+    for name, t in smed.items():
+        workers = 1 if name in ("plain loop", "batch, 1 worker") else 2
+        per_task = (t - work_s / workers) / args.short * 1000
+        extra = "" if name == "plain loop" else f"  overhead {per_task:6.1f} ms/task"
+        print(f"  {name:<26} {t:7.2f} s  {t / args.short * 1000:6.1f} ms/recording{extra}")
 
 
 if __name__ == "__main__":

@@ -24,6 +24,12 @@ only), flat foot (both) and push-off (toes only) are told apart. From that:
   path the root follows, is held to (`ins_root_hold`) and places new anchors under are the INS's
   measured body steps instead of the Motion's, blended by the INS's eased weight; where its weight
   is 0 the stage is exactly the one without it.
+- swinging feet from the insoles' INS (`InsTrack.foot_rel`, offline only): where each foot's own INS
+  is trusted, an unlocked foot's ankle is where the root, the network's mean ankle spacing and the
+  INS's place of that foot against the body put it (at least as high as the INS lifts it), so it
+  swings as far and as fast as the measured foot; its new anchors are placed where that lands it. The
+  offset between where a planted foot stood and where its INS puts it is carried into the swing and
+  let go over it (`off_decay` a frame), so the foot leaves the floor without a jump.
 - legs: the locked ankle is moved onto its target by analytic two-bone IK (hip-knee-ankle, the knee
   keeps its hinge, thigh and shin keep their lengths); a loaded ball turns the foot bone onto its
   anchor, keeping its length. Hips, spine, arms and head only move with the root.
@@ -213,6 +219,8 @@ class _Foot:
     pin: List[float] = field(default_factory=lambda: [0.0, 0.0])  # where the ankle stands (x, z)
     locked: bool = False  # the foot has a lock weight (its stance has begun)
     shown: Optional[List[float]] = None  # where the ankle was put in the last frame (world)
+    spacing: Optional[List[float]] = None  # the network's ankle against the root, running mean (x, z)
+    ins_off: List[float] = field(default_factory=lambda: [0.0, 0.0])  # where it is less where its INS puts it
 
 
 def _ease(x: float) -> float:
@@ -271,6 +279,24 @@ class ContactStage:
         out[:, 0], out[:, 2] = g[:, 0], g[:, 1]
         return out, w
 
+    def _swing(self, start: int, n: int) -> Optional[Tuple[list, list, list]]:
+        """Per frame of the chunk, each foot's INS place against the body (x, z), height above its
+        stances and weight (contact_ins.py), as plain lists; None without a per-foot INS."""
+        ins = self.ins
+        if ins is None or ins.foot_rel is None or ins.foot_height is None or ins.foot_weight is None:
+            return None
+        idx = np.arange(start, start + n)
+        inside = (idx >= 0) & (idx < len(ins))
+        step = np.zeros((n, 2, 2))
+        height = np.zeros((n, 2))
+        weight = np.zeros((n, 2))
+        step[inside] = ins.foot_rel[idx[inside]]
+        height[inside] = ins.foot_height[idx[inside]]
+        weight[inside] = ins.foot_weight[idx[inside]]
+        if not weight.any():
+            return None
+        return step.tolist(), height.tolist(), weight.tolist()
+
     def _reference(self, loads: np.ndarray) -> np.ndarray:
         if self.reference is not None:
             return self.reference
@@ -313,15 +339,22 @@ class ContactStage:
         assert self.geometry is not None
         self._next = motion.start + n
         heel, ball = contact_points(rel, self.geometry)
-        contact, lock, root, ankle_target, toe_w, ball_anchor = self._run(rel, heel, ball, model_root, ld, ref,
-                                                                           guided)
-        new_rel = _pin_legs(rel, root, lock, ankle_target, toe_w, ball_anchor, self.geometry)
+        swing = self._swing(motion.start, n)
+        contact, lock, root, want, active, toe_w, ball_anchor = self._run(rel, heel, ball, model_root, ld, ref,
+                                                                          guided, swing)
+        new_rel = _pin_legs(rel, root, active, want, toe_w, ball_anchor, self.geometry)
         guiding = self.ins is not None and float(np.max(self.ins.weight, initial=0.0)) > 0.0
         return _with_contact(motion, root, new_rel, contact, lock, "ins" if guiding else "on")
 
     def _run(self, rel: np.ndarray, heel: np.ndarray, ball: np.ndarray, model_root: np.ndarray,
-             loads: np.ndarray, ref: np.ndarray, guided: np.ndarray) -> tuple:
-        """The sequential part, in plain floats: contact, ramps, anchors and the root, per frame."""
+             loads: np.ndarray, ref: np.ndarray, guided: np.ndarray,
+             swing: Optional[Tuple[list, list, list]] = None) -> tuple:
+        """The sequential part, in plain floats: contact, ramps, anchors and the root, per frame.
+
+        swing: each foot's INS (`_swing`); where its weight is up, an unlocked foot's ankle is at the
+        body's root plus its INS place against the body plus where the network's ankle stands on
+        average (a running mean over about a second: the feet's spacing), at least as high as its INS
+        height above the floor, and lands (its new anchors) where that puts it."""
         p = self.params
         n = len(rel)
         ease_n = p.ease_frames
@@ -339,7 +372,8 @@ class ContactStage:
         contact = np.zeros((n, 4), np.uint8)
         lock = np.zeros((n, 2))
         root = np.empty((n, 3))
-        ankle_target = np.zeros((n, 2, 3))
+        want_world = np.zeros((n, 2, 3))
+        active = np.zeros((n, 2), bool)
         toe_w = np.zeros((n, 2))
         ball_anchor = np.zeros((n, 2, 3))
         r, bias, prev_model = self._root, self._bias, self._model_root
@@ -348,6 +382,10 @@ class ContactStage:
         holds = (p.root_hold + np.asarray(guided, np.float64) * (p.ins_root_hold - p.root_hold)).tolist()
         step_limit = p.max_foot_step
         feet = self._feet
+        ankle_clear = clearances(float(self.scale))[0] if swing is not None else 0.0
+        sw_step, sw_height, sw_weight = swing if swing is not None else (None, None, None)
+        spacing_rate = 1.0 / 30.0
+        off_decay = 0.8
         for f in range(n):
             m = mroot[f]
             v = [m[0] - prev_model[0], m[1] - prev_model[1], m[2] - prev_model[2]]
@@ -377,10 +415,29 @@ class ContactStage:
             pull_x, pull_z = trust * (m[0] - prov[0]), trust * (m[2] - prov[2])
             pull = (pull_x, 0.0, pull_z)
             a_now = [[prov[i] + ankles[k][f][i] + pull[i] for i in range(3)] for k in range(2)]
+            # where each foot's own INS puts its ankle (x, z), and how much that counts
+            gw = [0.0, 0.0] if sw_weight is None else sw_weight[f]
+            sw = [[0.0, 0.0], [0.0, 0.0]]
+            ins_at: List[Optional[List[float]]] = [None, None]
+            for k in range(2):
+                ft = feet[k]
+                ak = ankles[k][f]
+                if ft.spacing is None:
+                    ft.spacing = [ak[0], ak[2]]
+                ft.spacing = [ft.spacing[0] + spacing_rate * (ak[0] - ft.spacing[0]),
+                              ft.spacing[1] + spacing_rate * (ak[2] - ft.spacing[1])]
+                if gw[k] > 0.0:
+                    ins_x = m[0] + ft.spacing[0] + sw_step[f][k][0]
+                    ins_z = m[2] + ft.spacing[1] + sw_step[f][k][1]
+                    sw[k] = [ins_x + ft.ins_off[0], ins_z + ft.ins_off[1]]
+                    ins_at[k] = [ins_x, ins_z]
+                    a_now[k][0] += gw[k] * (sw[k][0] - a_now[k][0])
+                    a_now[k][2] += gw[k] * (sw[k][1] - a_now[k][2])
             for k in range(2):
                 ft = feet[k]
                 new_h, new_t = started[k]
                 hp, bp = heels[k][f], balls[k][f]
+                ak = ankles[k][f]
                 if new_h:
                     cur = [prov[0] + hp[0], prov[2] + hp[2]]
                     e_t = ease[ft.ramp_toe] if not new_t else 0.0
@@ -389,6 +446,9 @@ class ContactStage:
                         cur = [cur[0] + e_t * (hang[0] - cur[0]), cur[1] + e_t * (hang[1] - cur[1])]
                     else:
                         cur = [cur[0] + pull_x, cur[1] + pull_z]
+                        if gw[k] > 0.0:  # the heel lands where the foot's own INS brought it
+                            cur = [cur[0] + gw[k] * (sw[k][0] + hp[0] - ak[0] - cur[0]),
+                                   cur[1] + gw[k] * (sw[k][1] + hp[2] - ak[2] - cur[1])]
                     ft.heel_anchor = [cur[0], 0.0, cur[1]]
                     if not ft.locked:
                         # a new stance on the heel: the ankle will stand where the flat foot puts it,
@@ -403,10 +463,14 @@ class ContactStage:
                     if ft.ramp_heel > 0:  # the ball comes down in front of the standing ankle, foot flat
                         pitch_flat = math.atan2(geo.heel[1] - geo.ball[1], length + geo.ball[0] - geo.heel[0])
                         reach = (length + geo.ball[0]) * math.cos(pitch_flat) - geo.ball[1] * math.sin(pitch_flat)
-                        pin = ft.pin if ft.locked else [prov[0] + ankles[k][f][0], prov[2] + ankles[k][f][2]]
+                        pin = ft.pin if ft.locked else [prov[0] + ak[0], prov[2] + ak[2]]
                         ft.ball_anchor = [pin[0] + reach * ex, 0.0, pin[1] + reach * ez]
                     else:
-                        ft.ball_anchor = [prov[0] + bp[0] + pull_x, 0.0, prov[2] + bp[2] + pull_z]
+                        ba = [prov[0] + bp[0] + pull_x, prov[2] + bp[2] + pull_z]
+                        if gw[k] > 0.0:  # the ball lands where the foot's own INS brought it
+                            ba = [ba[0] + gw[k] * (sw[k][0] + bp[0] - ak[0] - ba[0]),
+                                  ba[1] + gw[k] * (sw[k][1] + bp[2] - ak[2] - ba[1])]
+                        ft.ball_anchor = [ba[0], 0.0, ba[1]]
                 # The pitch a hanging foot keeps: from heel strike it only turns down to flat, in push-off
                 # only further toe-down (after landing on the toes: the model's, at most flat), so the
                 # model's jitter cannot rock a planted foot.
@@ -441,25 +505,43 @@ class ContactStage:
                 ft = feet[k]
                 a = ankles[k][f]
                 here = [new_root[0] + a[0], new_root[1] + a[1], new_root[2] + a[2]]
+                g = gw[k]
+                if g > 0.0:
+                    up = max(here[1], ankle_clear + sw_height[f][k])
+                    here = [here[0] + g * (sw[k][0] - here[0]), here[1] + g * (up - here[1]),
+                            here[2] + g * (sw[k][1] - here[2])]
                 w = weights[k]
+                if g > 0.0 and not (ft.heel_pivot or ft.toe):
+                    # a released foot its INS carries leaves with the INS's speed at once: easing the
+                    # lock out would hold it back, and it would catch up with a jump
+                    w *= 1.0 - g
                 lock[f, k] = w
                 if w > 0.0:
                     tgt = targets[k]
                     want = [here[i] + w * (tgt[i] - here[i]) for i in range(3)]
                     # A locked foot never jumps: a window seam that throws the model's foot across the
-                    # floor as it lands is followed at most max_foot_step a frame.
-                    if ft.shown is not None:
+                    # floor as it lands is followed at most max_foot_step a frame. A foot its INS carries
+                    # moves as fast as the INS says while its lock eases in or out.
+                    if ft.shown is not None and (g <= 0.0 or w >= 1.0):
                         d = [want[i] - ft.shown[i] for i in range(3)]
                         dist = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
                         if dist > step_limit:
                             want = [ft.shown[i] + d[i] * (step_limit / dist) for i in range(3)]
-                            tgt = [here[i] + (want[i] - here[i]) / w for i in range(3)]
-                    ankle_target[f, k] = tgt
                     toe_w[f, k] = ease[ft.ramp_toe]
                     ball_anchor[f, k] = ft.ball_anchor
-                    ft.shown = want
                 else:
-                    ft.shown = here
+                    want = here
+                ft.shown = want
+                # a planted foot stands where it stands, not quite where its INS is: that offset is
+                # carried into the swing and let go over it, so the foot leaves without a jump
+                at = ins_at[k]
+                if at is not None and w >= 1.0:
+                    ft.ins_off = [want[0] - at[0], want[2] - at[1]]
+                else:
+                    ft.ins_off = [ft.ins_off[0] * off_decay, ft.ins_off[1] * off_decay]
+                if w > 0.0 or g > 0.0:
+                    want_world[f, k] = want
+                    active[f, k] = True
             if weights[0] > 0.0 or weights[1] > 0.0:
                 bias = [new_root[i] - r[i] - v[i] for i in range(3)]
             else:
@@ -467,7 +549,7 @@ class ContactStage:
             r = new_root
             root[f] = r
         self._root, self._bias, self._model_root = r, bias, prev_model
-        return contact, lock.astype(F32), root, ankle_target, toe_w, ball_anchor
+        return contact, lock.astype(F32), root, want_world, active, toe_w, ball_anchor
 
     def _root_from_feet(self, free: List[float], ankles: list, frame: list, f: int, ease: List[float],
                         a_now: List[List[float]], skip: Optional[list] = None, final: bool = False
@@ -610,21 +692,19 @@ def two_bone_ik(hip: np.ndarray, knee: np.ndarray, ankle: np.ndarray, target: np
     return new_knee, new_knee + l2[:, None] * shin
 
 
-def _pin_legs(rel: np.ndarray, root: np.ndarray, lock: np.ndarray, ankle_target: np.ndarray,
+def _pin_legs(rel: np.ndarray, root: np.ndarray, active: np.ndarray, want: np.ndarray,
               toe_w: np.ndarray, ball_anchor: np.ndarray, geo: FootGeometry) -> np.ndarray:
-    """Relative joints with each locked leg reaching its ankle target and a loaded ball turned onto its
-    anchor (vectorised over frames)."""
+    """Relative joints with each active leg reaching its ankle's place `want` (world) and a loaded ball
+    turned onto its anchor (vectorised over frames)."""
     out = rel.copy()
     side = rel[:, 0] - rel[:, 4]  # LeftUpLeg - RightUpLeg
     forward, _ = _unit(np.cross(side, _UP))
     for k, (hip, knee, ankle, toe) in enumerate(LEGS):
-        f = np.nonzero(lock[:, k] > 0)[0]
+        f = np.nonzero(active[:, k])[0]
         if not len(f):
             continue
         h, kn, a, t = rel[f, hip - 1], rel[f, knee - 1], rel[f, ankle - 1], rel[f, toe - 1]
-        w = lock[f, k].astype(np.float64)[:, None]
-        want = a + w * (ankle_target[f, k] - root[f] - a)
-        new_knee, new_ankle = two_bone_ik(h, kn, a, want, forward[f])
+        new_knee, new_ankle = two_bone_ik(h, kn, a, want[f, k] - root[f], forward[f])
         length = np.linalg.norm(t - a, axis=-1)
         u, nrm = foot_frames(a, t)
         # turn the foot about its lateral axis so that the ball point lands on its anchor

@@ -26,6 +26,11 @@ root follows the planted feet, and the path's turns are the INS's heading change
   `ease_frames` frames; the guide root moves by weight x INS step + (1 - weight) x the network's step,
   so switching between them changes the velocity, never the position.
 
+- each foot against the body (`foot_rel`, `foot_oscillation`): each foot's INS path less the mean of
+  both, with its drift (a random walk of stride errors) taken out by a centred moving average over
+  `oscillation_s`; and its height above its stances (`foot_height`). The stage swings an unlocked
+  foot by these where both feet are trusted (`foot_weight`).
+
 `ContactStage` stays causal given the per-frame steps: offline they come from the whole recording
 (`ins_track`); a live stage without them falls back to the network's step.
 """
@@ -55,6 +60,7 @@ class InsParams:
     yaw_window_s: float = 10.0
     ease_frames: int = 4
     smooth_s: float = 0.7  # the body's step: the feet's mean step averaged over about one step (Hann window)
+    oscillation_s: float = 2.0  # each foot against the body: its drift taken out over about two strides
 
 
 @dataclass
@@ -68,6 +74,11 @@ class InsTrack:
     rejected: int  # of those, not trusted
     yaw_deg: Dict[str, float]  # each foot's median turn onto the motion's frame
     agreement: Dict[str, float]  # each foot's acceleration agreement with the frames
+    # each foot's own INS path, for its swing (contact.py): where it is against the body (x, z), m,
+    # without the drift of either foot's path (`foot_oscillation`)
+    foot_rel: Optional[np.ndarray] = None  # [F, 2, 2] L then R
+    foot_height: Optional[np.ndarray] = None  # [F, 2] m above the floor level of its stances, >= 0
+    foot_weight: Optional[np.ndarray] = None  # [F, 2] 0..1, eased coverage of each foot alone
 
     def __len__(self) -> int:
         return len(self.step)
@@ -83,11 +94,22 @@ class InsTrack:
         return (f"INS fused: {self.strides - self.rejected} of {self.strides} strides trusted, "
                 f"{100 * self.coverage:.0f} % of frames")
 
+    def guide_arrays(self) -> Dict[str, np.ndarray]:
+        """What an output `.npz` carries of it (outputs.py), so a replay of the `.npz` is guided alike."""
+        out = {"ins_step": self.step, "ins_weight": self.weight}
+        if self.foot_rel is not None and self.foot_height is not None and self.foot_weight is not None:
+            out.update(ins_foot_rel=self.foot_rel, ins_foot_height=self.foot_height, ins_foot_weight=self.foot_weight)
+        return out
+
     @classmethod
-    def recorded(cls, step: np.ndarray, weight: np.ndarray) -> InsTrack:
-        """The guide an output `.npz` carries (outputs.py: ins_step, ins_weight)."""
+    def recorded(cls, step: np.ndarray, weight: np.ndarray, foot_rel: Optional[np.ndarray] = None,
+                 foot_height: Optional[np.ndarray] = None, foot_weight: Optional[np.ndarray] = None) -> InsTrack:
+        """The guide an output `.npz` carries (outputs.py: ins_step, ins_weight, ins_foot_*)."""
+        def f64(a: Optional[np.ndarray]) -> Optional[np.ndarray]:
+            return None if a is None else np.asarray(a, np.float64)
         return cls(step=np.asarray(step, np.float64), weight=np.asarray(weight, np.float64),
-                   distance_m=float("nan"), strides=0, rejected=0, yaw_deg={}, agreement={})
+                   distance_m=float("nan"), strides=0, rejected=0, yaw_deg={}, agreement={},
+                   foot_rel=f64(foot_rel), foot_height=f64(foot_height), foot_weight=f64(foot_weight))
 
 
 def _stride_ok(track, events, params: InsParams) -> np.ndarray:
@@ -146,6 +168,7 @@ def ins_track(report: GaitReport, frame_t: np.ndarray, frame_features: np.ndarra
     if x.shape != (F, 2 * FEATURES_PER_SIDE):
         raise S2MError(f"INS guide: {F} frame times but features of shape {list(x.shape)}")
     steps = np.zeros((2, F, 2))
+    heights = np.zeros((2, F))
     covered = np.zeros((2, F), bool)
     strides = rejected = 0
     yaw_deg: Dict[str, float] = {}
@@ -178,16 +201,59 @@ def ins_track(report: GaitReport, frame_t: np.ndarray, frame_features: np.ndarra
         cov = (bad[hi_i] - bad[lo_i] == 0) & (t >= first) & (t <= last)
         cov[0] = False
         covered[k] = cov
-    both = covered[0] & covered[1]
+        heights[k] = _height_above_stances(track, t)
     for s in segments:  # nothing is integrated across a clock gap
         if 0 <= s < F:
-            both[s] = False
+            covered[:, s] = False
+    both = covered[0] & covered[1]
     weight = _eased(both, p.ease_frames)
     step = _smoothed(np.where(both[:, None], 0.5 * (steps[0] + steps[1]), 0.0), both, p.smooth_s)
     step = np.where(weight[:, None] > 0, step, 0.0)  # an untaken step says nothing
+    foot_rel, on = foot_oscillation(steps, both, int(round(p.oscillation_s * 30.0)))
+    foot_weight = np.repeat(_eased(on, p.ease_frames)[:, None], 2, axis=1)
     return InsTrack(step=step, weight=weight,
                     distance_m=float(report.walking_distance_m), strides=strides, rejected=rejected,
-                    yaw_deg=yaw_deg, agreement=agreement)
+                    yaw_deg=yaw_deg, agreement=agreement, foot_rel=foot_rel,
+                    foot_height=np.where(foot_weight > 0, heights.T, 0.0), foot_weight=foot_weight)
+
+
+def foot_oscillation(steps: np.ndarray, on: np.ndarray, window: int) -> tuple:
+    """Each foot's place against the body from the feet's INS steps [2, F, 2]: per run of frames where
+    both are trusted (`on` [F]), each foot's path less the mean of both, less its own centred moving
+    average over a Hann window of `window` frames (about two strides). Each foot's path drifts by
+    its stride errors; what is left is the foot swinging ahead of and behind the body, which the
+    contact stage puts on its own root. -> [F, 2, 2] (x, z) m, and [F] where it is defined (runs of
+    at least `window` frames)."""
+    F = steps.shape[1]
+    out = np.zeros((F, 2, 2))
+    defined = np.zeros(F, bool)
+    w = np.hanning(window + 2)[1:-1] if window >= 3 else np.ones(1)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], on.astype(np.int8), [0]])))
+    for a, b in zip(edges[::2], edges[1::2]):
+        if b - a < window:
+            continue
+        path = np.cumsum(steps[:, a:b], axis=1)  # [2, n, 2]
+        rel = path - path.mean(axis=0, keepdims=True)
+        norm = np.convolve(np.ones(b - a), w, "same")
+        for k in range(2):
+            for i in range(2):
+                out[a:b, k, i] = rel[k, :, i] - np.convolve(rel[k, :, i], w, "same") / norm
+        defined[a:b] = True
+    return out, defined
+
+
+def _height_above_stances(track, t: np.ndarray) -> np.ndarray:
+    """[F] a foot's INS height at times t above the level of its stances: its height less the line
+    through the mean heights of its ZUPT intervals (what vertical drift survives the velocity
+    correction is taken out stance to stance), at least 0, at most 0.5 m."""
+    z = track.zupt
+    y = track.position[:, 1]
+    if not len(z):
+        return np.zeros(len(t))
+    mid = np.array([0.5 * (track.t_s[a] + track.t_s[b]) for a, b in z])
+    level = np.array([float(np.mean(y[a:b + 1])) for a, b in z])
+    above = np.interp(t, track.t_s, y) - np.interp(t, mid, level)
+    return np.clip(above, 0.0, 0.5)
 
 
 def _smoothed(step: np.ndarray, on: np.ndarray, seconds: float) -> np.ndarray:

@@ -176,7 +176,7 @@ def write_files(result: DemoResult, out_dir: PathLike, model: Model) -> List[Pat
     write_bvh(paths[0], motion.global_joints, fps=motion.fps, floor_median=True)
     write_bvh(paths[1], clip.joints, fps=clip.fps)
     config = {"model": str(model.path), "source": "s2m demo (synthetic, held out)", **motion.info}
-    guide = {} if result.ins is None else {"ins_step": result.ins.step, "ins_weight": result.ins.weight}
+    guide = {} if result.ins is None else result.ins.guide_arrays()
     arrays = npz_arrays(motion, config=config, insole=clip.insole, metrics=result.metrics, extra=guide)
     arrays["joints"] = np.asarray(clip.joints, np.float32)
     with atomic_file(paths[2], "wb") as f:

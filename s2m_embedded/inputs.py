@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -50,6 +50,8 @@ class ReplayInput:
     # an output .npz's INS guide of the contact stage (outputs.py: ins_step [F, 2], ins_weight [F])
     ins_step: Optional[np.ndarray] = None
     ins_weight: Optional[np.ndarray] = None
+    # ... and its feet's (ins_foot_rel [F, 2, 2], ins_foot_height [F, 2], ins_foot_weight [F, 2]), or None
+    ins_feet: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None
 
     @property
     def clock_gaps(self) -> int:
@@ -57,6 +59,7 @@ class ReplayInput:
         return int(np.count_nonzero(self.frames.flags & FLAG_INPUT_GAP))
 
 
+FOOT_GUIDE = ("ins_foot_rel", "ins_foot_height", "ins_foot_weight")
 MAX_NPZ_INPUT_BYTES = 1 << 30  # 1 GiB: about 50 hours of 30 Hz insole frames with their poses
 
 
@@ -68,7 +71,7 @@ def _is_session_file(path: Path) -> bool:
 
 def _load_npz(path: Path) -> ReplayInput:
     data = bounded.read_npz(path, MAX_NPZ_INPUT_BYTES, ".npz recording", dtypes="biufU")
-    for key in ("insole", "joints", "t", "flags", "ins_step", "ins_weight"):
+    for key in ("insole", "joints", "t", "flags", "ins_step", "ins_weight", *FOOT_GUIDE):
         if key in data and data[key].dtype.kind not in "biuf":
             raise S2MError(f"{path}: '{key}' holds {data[key].dtype} values, numbers expected")
     if "insole" not in data:
@@ -99,6 +102,18 @@ def _load_npz(path: Path) -> ReplayInput:
             raise S2MError(f"{path}: 'ins_step' must be finite metres per frame (at most 1) and 'ins_weight' "
                            "within 0..1")
         result.ins_step, result.ins_weight = step, weight
+    if any(k in data for k in FOOT_GUIDE):
+        rel, height, weight = (np.asarray(data.get(k, np.zeros(0)), np.float64) for k in FOOT_GUIDE)
+        if rel.shape != (F, 2, 2) or height.shape != (F, 2) or weight.shape != (F, 2) or result.ins_step is None:
+            raise S2MError(f"{path}: {', '.join(FOOT_GUIDE)} {list(rel.shape)}, {list(height.shape)}, "
+                           f"{list(weight.shape)}: [{F}, 2, 2], [{F}, 2] and [{F}, 2] expected together, with "
+                           "ins_step and ins_weight (or none of them)")
+        if not (np.isfinite(rel).all() and np.isfinite(height).all() and np.isfinite(weight).all()
+                and np.abs(rel).max(initial=0) <= 5.0 and height.min(initial=0) >= 0 and height.max(initial=0) <= 1
+                and weight.min(initial=0) >= 0 and weight.max(initial=0) <= 1):
+            raise S2MError(f"{path}: 'ins_foot_rel' must be finite metres (at most 5), 'ins_foot_height' "
+                           "0..1 m and 'ins_foot_weight' within 0..1")
+        result.ins_feet = (rel, height, weight)
     return result
 
 

@@ -34,8 +34,11 @@ Contact state, when the stage ran: the `.npz` has `contact` [F, 4] uint8 (L heel
 loaded, 0/1) and `foot_lock` [F, 2] float32 (the stage's lock weight, L and R, 0..1); each `.jsonl`
 line has "contact": [lh, lt, rh, rt] and "lock": [l, r]. When the insoles' INS guided the stage's root
 (`--contact ins`, contact_ins.py), the `.npz` also has `ins_step` [F, 2] float64 (the INS's body step
-into each frame, x and z, metres) and `ins_weight` [F] float64 (0..1, how much of it was taken), so a
-replay of the `.npz`, which has no device-rate samples, makes the same poses.
+into each frame, x and z, metres) and `ins_weight` [F] float64 (0..1, how much of it was taken), and
+for the swinging feet `ins_foot_rel` [F, 2, 2] float64 (each foot's INS place against the body, x and
+z, metres, L then R), `ins_foot_height` [F, 2] float64 (its height above its stances, metres) and
+`ins_foot_weight` [F, 2] float64 (0..1), so a replay of the `.npz`, which has no device-rate samples,
+makes the same poses.
 """
 from __future__ import annotations
 

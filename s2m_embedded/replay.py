@@ -162,7 +162,7 @@ def replay_input(model: Model, model_file: Path, data: ReplayInput, sampling: ar
     ins_note = ""
     if sampling.contact == "ins":
         if data.ins_step is not None and data.ins_weight is not None:
-            ins = InsTrack.recorded(data.ins_step, data.ins_weight)
+            ins = InsTrack.recorded(data.ins_step, data.ins_weight, *(data.ins_feet or ()))
             ins_note = ins.summary()
         elif report is None:
             ins_note = "INS not used: " + (insoles_note if data.kind in ("opengo", "session")
@@ -205,7 +205,7 @@ def replay_input(model: Model, model_file: Path, data: ReplayInput, sampling: ar
     }
     files.metrics = metrics
     if ins is not None and contact:
-        files.extra = {"ins_step": ins.step, "ins_weight": ins.weight}
+        files.extra = ins.guide_arrays()
     if before_files is not None:
         before_files()
     written = files.close()

@@ -352,7 +352,7 @@ def _poses(path: Path) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 def _ins_guide(path: Path) -> dict:
     """The contact stage's INS guide a pose .npz carries (none from a live session)."""
     with np.load(path) as npz:
-        return {k: npz[k] for k in ("ins_step", "ins_weight") if k in npz}
+        return {k: npz[k] for k in npz.files if k.startswith("ins_")}
 
 
 def _replay_alone(tiny: Path, tmp_path: Path, insole: np.ndarray, name: str,

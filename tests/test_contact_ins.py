@@ -80,7 +80,10 @@ def test_fused_root_follows_the_measured_strides_not_the_short_ones(jog) -> None
     assert final_root_error(j_ins, truth) < 0.2 * final_root_error(j_on, truth)
     m_on, m_ins = compute_metrics(j_on, truth), compute_metrics(j_ins, truth)
     assert m_ins["MRPE"] < 0.1 * m_on["MRPE"] and m_ins["MRPE"] < 15.0
-    assert m_ins["MPJPE_legs"] <= m_on["MPJPE_legs"] + 0.3
+    # these legs are the truth's own: the feet's INS can only cost a little in swing, the root's none
+    body_only = contact.apply_contact(raw, clip.insole, ins=replace(track, foot_rel=None))
+    assert compute_metrics(_placed(body_only), truth)["MPJPE_legs"] <= m_on["MPJPE_legs"] + 0.3
+    assert m_ins["MPJPE_legs"] <= m_on["MPJPE_legs"] + 1.5
     # the stage's own guarantees hold: bone lengths, planted feet on the floor, no added pops
     assert contact.bone_length_error(raw.global_joints, fused.global_joints) < 1e-5
     stance = contact.stance_mask(clip.insole).all(axis=1)
@@ -90,6 +93,58 @@ def test_fused_root_follows_the_measured_strides_not_the_short_ones(jog) -> None
     exact = contact.apply_contact(_short_strides(clip, 1.0), clip.insole)
     assert contact.transition_jump(j_ins, clip.insole) <= contact.transition_jump(exact.global_joints,
                                                                                   clip.insole) + 2.0
+
+
+def _still_legs(clip: synthetic.SyntheticClip) -> Motion:
+    """`_short_strides` whose feet hardly swing as well: each leg joint against the root is the truth's
+    averaged over 1.5 s, so the feet stay under the body, as the network's do on the real walks."""
+    m = _short_strides(clip)
+    rel = np.asarray(m.relative_joints, np.float64).copy()
+    w = np.hanning(47)[1:-1]
+    w /= w.sum()
+    for j in range(8):  # joints 1..8: both legs
+        for i in range(3):
+            pad = np.pad(rel[:, j, i], len(w) // 2, mode="edge")
+            rel[:, j, i] = np.convolve(pad, w, "valid")
+    root = np.asarray(m.root, np.float64)
+    joints = np.concatenate([root[:, None], root[:, None] + rel], axis=1)
+    return Motion(joints.astype(F32), root.astype(F32), rel.astype(F32), np.zeros((len(root), 66), F32))
+
+
+def _swing_speed(joints: np.ndarray, insole: np.ndarray) -> float:
+    """Median horizontal ankle speed (m/s) over both feet's swing frames (no stance by the metric)."""
+    stance = contact.stance_mask(insole)
+    v = [np.linalg.norm(np.diff(joints[:, a, [0, 2]], axis=0), axis=1)[~stance[1:, k]] * 30.0
+         for k, a in enumerate((3, 7))]
+    return float(np.median(np.concatenate(v)))
+
+
+def test_swinging_feet_follow_their_own_ins_where_the_legs_do_not_swing(jog) -> None:
+    clip, _, track = jog
+    truth = clip.joints.astype(np.float64)
+    raw = _still_legs(clip)
+    body_only = _placed(contact.apply_contact(raw, clip.insole, ins=replace(track, foot_rel=None)))
+    fused = contact.apply_contact(raw, clip.insole, ins=track)
+    j = _placed(fused)
+    true_swing = _swing_speed(truth, clip.insole)
+    assert _swing_speed(body_only, clip.insole) < 0.8 * true_swing  # the body moves, the legs hardly swing
+    assert abs(_swing_speed(j, clip.insole) - true_swing) < 0.2 * true_swing  # the lock eases out and in
+    legs_body, legs = (compute_metrics(x, truth)["MPJPE_legs"] for x in (body_only, j))
+    assert legs < 0.6 * legs_body
+    # a swinging foot clears the floor as the truth's does, and lands where it stands
+    stance = contact.stance_mask(clip.insole)
+    for k, a in enumerate((3, 7)):
+        lift, true_lift = (np.percentile(x[~stance[:, k], a, 1], 95) - np.median(x[stance[:, k], a, 1])
+                           for x in (j, truth))
+        assert abs(lift - true_lift) < 0.05
+    # a stance ankle rolls with these averaged feet as it does without the feet's INS
+    assert contact.skate(j, clip.insole) < contact.skate(body_only, clip.insole) + 1.5
+    assert np.median(np.abs(sole_heights(fused.global_joints)[stance.all(axis=1)])) < 0.01
+    assert contact.bone_length_error(raw.global_joints, fused.global_joints) < 1e-5
+    # leaving the floor, the foot takes up the INS's speed without a jump (without the feet's INS it
+    # is thrown forward at each landing)
+    assert contact.transition_jump(j, clip.insole) < 1.6 * contact.transition_jump(truth, clip.insole)
+    assert contact.transition_jump(j, clip.insole) < 0.5 * contact.transition_jump(body_only, clip.insole)
 
 
 def test_fusion_with_the_bundled_network_is_no_worse_against_the_truth() -> None:

@@ -121,7 +121,9 @@ def test_npz_input_with_ground_truth_prints_the_metrics(replayed: dict, bundle: 
     src = tmp_path / "clip.npz"
     # the INS guide of the contact stage travels with the frames: without it (an .npz has no device-rate
     # samples) the root would follow the network's steps, not the insoles' strides
-    np.savez(src, insole=npz["insole"], joints=truth, ins_step=npz["ins_step"], ins_weight=npz["ins_weight"])
+    guide = {k: v for k, v in npz.items() if k.startswith("ins_")}
+    assert {"ins_step", "ins_weight", "ins_foot_rel", "ins_foot_height", "ins_foot_weight"} <= set(guide)
+    np.savez(src, insole=npz["insole"], joints=truth, **guide)
     out = tmp_path / "again.npz"
     result = s2m(str(src), "--model", str(bundle), "--steps", "4", "-o", str(out))
     assert result.returncode == 0, result.stderr
