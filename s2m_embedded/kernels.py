@@ -21,18 +21,50 @@ from .errors import S2MError
 F32 = np.float32
 
 LN_EPS = 1e-5  # torch.nn.LayerNorm default, used by every norm of the authors' networks
-# The exponentials are powers of two: NumPy's float32 exp2 takes half the time of its exp
-# (measured: 96 against 184 us for 360,000 values), and the base change is free where the
-# exponent comes out of a product anyway: log2(e) is folded into the attention's query
-# weights (model.py) and into GELU's constant below. Softmax is base-independent:
-# softmax(s) = 2^(s log2 e) / sum 2^(s log2 e).
 LOG2E = 1.0 / math.log(2.0)
+
+
+def fast_exp2() -> bool:
+    """Whether this machine's NumPy has the faster float32 exponential in base 2.
+
+    NumPy's float32 exp2 is a vectorised (SVML) loop only where the CPU has AVX512_SKX; its exp is
+    vectorised from AVX2 on. Measured on 360,000 values: a Xeon with AVX512_SKX 96 us exp2 against
+    184 us exp; an AMD EPYC with AVX2 only 975 us exp2 against 490 us exp. Softmax is
+    base-independent (softmax(s) = 2^(s log2 e) / sum 2^(s log2 e)) and the base change is free
+    where the exponent comes out of a product: the base's log(e) is folded into the attention's
+    query weights (model.py) and into GELU's constant. A CPU feature, not a timing, decides, so
+    every process of a run folds and exponentiates alike; $S2M_EXP_BASE (2 or e) overrides it.
+    """
+    env = os.environ.get("S2M_EXP_BASE", "").strip().lower()
+    if env in ("2", "e"):
+        return env == "2"
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as features
+    except ImportError:  # NumPy 1.x
+        try:
+            from numpy.core._multiarray_umath import __cpu_features__ as features
+        except ImportError:
+            return False
+    return bool(features.get("AVX512_SKX"))
+
+
+BASE2 = fast_exp2()
+# exponents are kept in units of the chosen base: s log_b(e)
+EXP_UNIT = LOG2E if BASE2 else 1.0
 # NumPy cannot set the CPU's flush-to-zero mode, and arithmetic on subnormal floats (below
 # 1.2e-38, what 2^s gives for s under -126) is ~100x slower on x86 and ARM alike; so
-# softmax exponents are floored at -115. 2^-115 = 2.4e-35: invisible next to the 1 of a
-# softmax row's maximum.
-EXP2_FLOOR = np.float32(-115.0)
-EXP2_SAFE = 115.0  # |s| below this: 2^s is a normal float32 and sums of thousands stay finite
+# softmax exponents are floored at 2^-115 = 2.4e-35: invisible next to the 1 of a softmax
+# row's maximum. In either base: -115 (base 2), -115 ln 2 (base e).
+_FLOOR_2, _SAFE_2 = -115.0, 115.0  # |s| below this (base 2): 2^s is a normal float32 and sums of thousands stay finite
+
+
+def exp_limits(base2: bool = BASE2) -> Tuple[np.float32, float]:
+    """(floor, safe bound) of softmax exponents in the units of the base."""
+    unit = 1.0 if base2 else math.log(2.0)
+    return np.float32(_FLOOR_2 * unit), _SAFE_2 * unit
+
+
+EXP_FLOOR, EXP_SAFE = exp_limits()
 
 # Normal upper tail Q(a) = phi(a) * t * P(t), t = 1 / (1 + p a), a >= 0: the classic five-term
 # approximation of the normal distribution (Abramowitz & Stegun 26.2.17, |error| < 7.5e-8,
@@ -41,7 +73,6 @@ _P = 0.2316419
 _B = np.array([0.319381530, -0.356563782, 1.781477937, -1.821255978, 1.330274429]) / math.sqrt(2 * math.pi)
 _B32 = [np.float32(b) for b in _B]
 _INV_P = np.float32(1.0 / _P)
-_HALF_LOG2E = np.float32(0.5 * LOG2E)
 
 
 _ONES: dict = {}
@@ -55,14 +86,15 @@ def _ones(n: int) -> np.ndarray:
     return col
 
 
-def gelu_(x: np.ndarray, a: np.ndarray, t: np.ndarray, poly: np.ndarray) -> np.ndarray:
+def gelu_(x: np.ndarray, a: np.ndarray, t: np.ndarray, poly: np.ndarray, base2: bool = BASE2) -> np.ndarray:
     """Exact (erf) GELU, x * Phi(x), in place on x; a, t, poly are scratch of x's shape.
 
     gelu(x) = max(x, 0) - |x| Q(|x|), which is x - x Q(x) for x >= 0 and x Q(-x) = x Phi(x)
     for x < 0, so one tail evaluation on |x| serves both signs. Each line is one pass over
     memory, so the algebra is arranged for few of them: 1 / (1 + p a) as (1/p) / (1/p + a),
-    phi's exp(-a^2 / 2) as a division by 2^(a^2 log2(e) / 2) (past |x| = 13.3 that is inf and
-    the tail exactly 0, with no subnormal and no clamp), max(x, 0) as (x + |x|) / 2.
+    phi's exp(-a^2 / 2) as a division by exp(a^2 / 2) (2^(a^2 log2(e) / 2) where exp2 is the
+    faster: fast_exp2; past |x| = 13.3 that is inf and the tail exactly 0, with no subnormal and
+    no clamp), max(x, 0) as (x + |x|) / 2.
     """
     np.abs(x, out=a)
     np.add(a, _INV_P, out=t)
@@ -72,9 +104,9 @@ def gelu_(x: np.ndarray, a: np.ndarray, t: np.ndarray, poly: np.ndarray) -> np.n
         poly += b
         poly *= t
     np.multiply(a, a, out=t)  # t is free again
-    t *= _HALF_LOG2E
+    t *= np.float32(0.5 * LOG2E) if base2 else np.float32(0.5)
     with np.errstate(over="ignore"):  # inf is the intended value there (see above)
-        np.exp2(t, out=t)
+        (np.exp2 if base2 else np.exp)(t, out=t)
     poly /= t
     poly *= a  # |x| Q(|x|)
     x += a
@@ -140,20 +172,22 @@ def standardize_folded_(x: np.ndarray, out: np.ndarray) -> np.ndarray:
     return out
 
 
-def softmax2_rows_(s: np.ndarray, bound: float = float("inf")) -> np.ndarray:
-    """2^(s - rowmax) in place over the last axis (s in log2 units); returns the row sums [..., 1].
+def softmax_rows_(s: np.ndarray, bound: float = float("inf"), base2: bool = BASE2) -> np.ndarray:
+    """b^(s - rowmax) in place over the last axis (s in units of the base b: 2 or e, fast_exp2);
+    returns the row sums [..., 1].
 
     The division is left to the caller, who applies it to the much smaller (P V) product.
-    `bound` is an upper bound of |s| known to the caller: below EXP2_SAFE, 2^s can neither
-    overflow nor turn subnormal, so the max-subtraction (a reduction and two passes over
-    s, the most expensive part of a softmax in NumPy) is skipped. The result is the same
+    `bound` is an upper bound of |s| known to the caller: below the safe bound (exp_limits), b^s
+    can neither overflow nor turn subnormal, so the max-subtraction (a reduction and two passes
+    over s, the most expensive part of a softmax in NumPy) is skipped. The result is the same
     softmax up to rounding.
     """
-    if bound >= EXP2_SAFE:
+    floor, safe = exp_limits(base2)
+    if bound >= safe:
         m = s.max(axis=-1, keepdims=True)
         np.subtract(s, m, out=s)
-        np.maximum(s, EXP2_FLOOR, out=s)  # 2^-115 = 2.4e-35 stays a normal float32 (see EXP2_FLOOR)
-    np.exp2(s, out=s)
+        np.maximum(s, floor, out=s)  # b^floor = 2.4e-35 stays a normal float32 (see exp_limits)
+    (np.exp2 if base2 else np.exp)(s, out=s)
     return np.matmul(s, _ones(s.shape[-1]))  # row sums: a BLAS matvec is ~4x faster than .sum(-1)
 
 
@@ -223,7 +257,7 @@ def standardize(x: np.ndarray) -> np.ndarray:
 
 
 def attend(q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """softmax(q k^T) v per head, q in log2 units (scale and log2(e) already in it), heads
+    """softmax(q k^T) v per head, q in the base's units (scale and EXP_UNIT already in it), heads
     concatenated per token.
 
     q [b, h, Nq, e], k, v [b, h, Nk, e] -> [b Nq, h e]. q, k, v may be strided views of a
@@ -234,7 +268,7 @@ def attend(q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
     out = np.empty((b, nq, h, e), F32)
     for i in range(b):  # one window's weights at a time stay in the core's cache (2-8 % faster)
         s = np.matmul(q[i], k[i].swapaxes(-1, -2))  # [h, Nq, Nk]
-        sums = softmax2_rows_(s, dot_bound(q[i], k[i]))  # [h, Nq, 1]
+        sums = softmax_rows_(s, dot_bound(q[i], k[i]))  # [h, Nq, 1]
         np.matmul(s, v[i], out=out[i].transpose(1, 0, 2))  # [h, Nq, e] view of the rows
         # normalise the small [Nq, e] product rather than the [Nq, Nk] weights, token-major
         # (contiguous rows: half the time of the same product on the head-major view)

@@ -10,8 +10,8 @@
 The weights are prepared once at load (bottom of the file), so that the forward pass is matrix
 products and a few in-place kernels (kernels.py): weights transposed to [in, out]; each
 LayerNorm's gamma and beta folded into the linear after it, and its centring too (the linear's
-column sums ride in its product: kernels.standardize_folded_); the attention scale and log2(e)
-folded into the queries' weights (softmax in base 2); the step path (`timestep_emb`, then
+column sums ride in its product: kernels.standardize_folded_); the attention scale and the
+softmax base's log(e) folded into the queries' weights (kernels.fast_exp2); the step path (`timestep_emb`, then
 every layer's `linear_tmp`) tabulated for all T steps. How a call is split over cores is
 parallel/'s business: the denoiser below computes one share of a call, a block of token rows.
 
@@ -33,8 +33,8 @@ from . import blas, bundle, cores
 from .allocator import keep_freed_memory
 from .errors import S2MError
 from .kernels import (
+    EXP_UNIT,
     FOLDED_COLS,
-    LOG2E,
     attend,
     default_threads,
     folded_weights,
@@ -75,7 +75,7 @@ class SelfAttention:
     """A denoiser layer's self-attention, after its LayerNorm (norm1)."""
 
     heads: int
-    qkv: np.ndarray  # [d + 2, 3d]: folded norm1 + in_proj (q, k, v columns); q scaled by log2(e) / sqrt(e)
+    qkv: np.ndarray  # [d + 2, 3d]: folded norm1 + in_proj (q, k, v columns); q scaled by EXP_UNIT / sqrt(e)
     out: np.ndarray  # [d, d] out_proj (its bias is in DenoiserLayer.step)
 
 
@@ -127,7 +127,7 @@ class DisplacementNet:
     embed: Tuple[Linear, Linear]  # GELU between
     positions: np.ndarray  # [>= W, d]
     heads: int
-    qkv: Linear  # [d, 3d], q columns scaled by log2(e) / sqrt(e)
+    qkv: Linear  # [d, 3d], q columns scaled by EXP_UNIT / sqrt(e)
     attn_out: Linear
     norm1: LayerNorm
     ffn: Tuple[Linear, Linear]  # GELU between
@@ -453,13 +453,13 @@ def _fold_norm(p: Params, norm: str, w_t: np.ndarray, b: np.ndarray) -> Tuple[np
 
 def _in_proj(p: Params, prefix: str, heads: int, norm: Optional[str] = None) -> Tuple[np.ndarray, np.ndarray]:
     """torch MultiheadAttention's packed in_proj as [d, 3d] (q, k, v columns), after the LayerNorm
-    `norm` folded in, with softmax's 1 / sqrt(e) and log2(e) (base 2: kernels.py) in q's columns."""
+    `norm` folded in, with softmax's 1 / sqrt(e) and the base's EXP_UNIT (kernels.fast_exp2) in q's columns."""
     w = np.ascontiguousarray(p[f"{prefix}.in_proj_weight"].T)
     b = p[f"{prefix}.in_proj_bias"].copy()
     if norm is not None:
         w, b = _fold_norm(p, norm, w, b)
     d = w.shape[0]
-    scale = F32(LOG2E / np.sqrt(d // heads))
+    scale = F32(EXP_UNIT / np.sqrt(d // heads))
     w[:, :d] *= scale
     b[:d] *= scale
     return w, b
@@ -483,8 +483,8 @@ def prepare_denoiser(p: Params, cond: Params, cfg: Dict[str, Any]) -> Denoiser:
         # proj_q [8, d, dk] -> one [d, 8 dk] matrix; columns of head i are i*dk..(i+1)*dk
         q_w = np.ascontiguousarray(cond[f"{ca}.proj_q"].transpose(1, 0, 2).reshape(d, d))
         q_w, q_b = _fold_norm(cond, f"{pre}.norm", q_w, cond[f"{ca}.bias_q"].reshape(d))
-        q_w *= F32(LOG2E / np.sqrt(dk))  # base-2 softmax, as in _in_proj
-        q_b *= F32(LOG2E / np.sqrt(dk))
+        q_w *= F32(EXP_UNIT / np.sqrt(dk))  # the softmax's base, as in _in_proj
+        q_b *= F32(EXP_UNIT / np.sqrt(dk))
         linear1 = _lin(p, f"{pre}.linear1")
         layers.append(DenoiserLayer(
             self_attn=SelfAttention(H, folded_weights(qkv_w, qkv_b), attn_out.w),

@@ -6,12 +6,12 @@ import pytest
 
 from s2m_embedded.kernels import (
     CENTRING_LIMIT,
-    EXP2_SAFE,
     FOLDED_COLS,
     LN_EPS,
+    exp_limits,
     folded_weights,
     gelu_,
-    softmax2_rows_,
+    softmax_rows_,
     standardize_,
     standardize_folded_,
 )
@@ -57,11 +57,12 @@ def test_folded_layernorm_accepts_strided_row_blocks():
     np.testing.assert_allclose(got, _layernorm64(block), atol=3e-6)
 
 
-def test_gelu_is_exact_erf_gelu_over_the_whole_range():
+@pytest.mark.parametrize("base2", [True, False])
+def test_gelu_is_exact_erf_gelu_over_the_whole_range(base2):
     x = np.concatenate([np.linspace(-15, 15, 20001), [-1e4, -40, -13.4, -13.2, 13.2, 40, 1e4, 0.0]]).astype(F32)
     want = np.array([v * 0.5 * (1 + math.erf(v / math.sqrt(2))) for v in x.astype(np.float64)])
     s = np.empty((3,) + x.shape, F32)
-    got = gelu_(x.copy(), s[0], s[1], s[2])
+    got = gelu_(x.copy(), s[0], s[1], s[2], base2)
     assert np.isfinite(got).all()
     small = np.abs(x) <= 1
     assert np.abs(got - want)[small].max() <= 2e-7  # absolute near 0
@@ -72,17 +73,18 @@ def test_gelu_is_exact_erf_gelu_over_the_whole_range():
     assert got[x <= -13.4].max() == 0.0 and (got[x >= 13.2] == x[x >= 13.2]).all()
 
 
-@pytest.mark.parametrize("scale", [1.0, 60.0])  # below and above EXP2_SAFE: no max-subtraction / with it
-def test_base2_softmax_rows(scale):
+@pytest.mark.parametrize("base2", [True, False])  # both bases: which one runs depends on the CPU (fast_exp2)
+@pytest.mark.parametrize("scale", [1.0, 60.0])  # below and above the safe bound: no max-subtraction / with it
+def test_softmax_rows_in_either_base(scale, base2):
     rng = np.random.default_rng(3)
     s = (rng.standard_normal((4, 30, 50)) * scale).astype(F32)
     bound = float(np.abs(s).max())
-    assert (bound < EXP2_SAFE) == (scale == 1.0)
+    assert (bound < exp_limits(base2)[1]) == (scale == 1.0)
     s64 = s.astype(np.float64)
-    p64 = np.exp2(s64 - s64.max(-1, keepdims=True))
+    p64 = (np.exp2 if base2 else np.exp)(s64 - s64.max(-1, keepdims=True))
     want = p64 / p64.sum(-1, keepdims=True)
     e = s.copy()
-    sums = softmax2_rows_(e, bound)
+    sums = softmax_rows_(e, bound, base2)
     got = e / sums
     assert np.isfinite(got).all()
     np.testing.assert_allclose(got, want, atol=2e-7, rtol=2e-6)
