@@ -78,9 +78,6 @@ class ContactParams:
     heel_share_on: float = 0.5  # the ankle pivots while the heel carries more than this share ...
     heel_share_off: float = 0.4  # ... until its share falls below this (push-off: the toe pivots)
     ease_frames: int = 4  # lock weights ramp over this many frames
-    # a released foot leaves at once, the offset from where it stood decaying by this a frame (0: its
-    # lock eases out over ease_frames instead)
-    release_decay: float = 0.8
     bias_decay: float = 0.85  # per frame, the correction velocity kept once no foot is locked
     max_foot_step: float = 0.08  # m per frame: the most a locked ankle moves
     max_correction: float = 0.015  # m per frame: the most the root's step may differ from the model's
@@ -224,7 +221,6 @@ class _Foot:
     shown: Optional[List[float]] = None  # where the ankle was put in the last frame (world)
     spacing: Optional[List[float]] = None  # the network's ankle against the root, running mean (x, z)
     ins_off: List[float] = field(default_factory=lambda: [0.0, 0.0])  # where it is less where its INS puts it
-    carry: List[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # where it is shown less the network's ankle
 
 
 def _ease(x: float) -> float:
@@ -390,7 +386,6 @@ class ContactStage:
         sw_step, sw_height, sw_weight = swing if swing is not None else (None, None, None)
         spacing_rate = 1.0 / 30.0
         off_decay = 0.8
-        carry_decay = p.release_decay
         for f in range(n):
             m = mroot[f]
             v = [m[0] - prev_model[0], m[1] - prev_model[1], m[2] - prev_model[2]]
@@ -516,23 +511,12 @@ class ContactStage:
                     here = [here[0] + g * (sw[k][0] - here[0]), here[1] + g * (up - here[1]),
                             here[2] + g * (sw[k][1] - here[2])]
                 w = weights[k]
-                lock[f, k] = w  # the lock's eased weight; a released foot's place eases out by its carry
-                released = not (ft.heel_pivot or ft.toe)
-                if g > 0.0 and released:
+                if g > 0.0 and not (ft.heel_pivot or ft.toe):
                     # a released foot its INS carries leaves with the INS's speed at once: easing the
                     # lock out would hold it back, and it would catch up with a jump
                     w *= 1.0 - g
-                carried = g <= 0.0 and released and w > 0.0 and carry_decay > 0.0
-                if carried:
-                    # a released foot leaves at the network's speed, the offset from where it stood let
-                    # go over the next frames, rather than held back by its lock and then catching up
-                    w = 0.0
-                if carried or (released and g <= 0.0 and w <= 0.0 and carry_decay > 0.0 and any(ft.carry)):
-                    want = [here[i] + ft.carry[i] for i in range(3)]
-                    ft.carry = [c * carry_decay for c in ft.carry]
-                    if max(abs(c) for c in ft.carry) < 1e-4:
-                        ft.carry = [0.0, 0.0, 0.0]
-                elif w > 0.0:
+                lock[f, k] = w
+                if w > 0.0:
                     tgt = targets[k]
                     want = [here[i] + w * (tgt[i] - here[i]) for i in range(3)]
                     # A locked foot never jumps: a window seam that throws the model's foot across the
@@ -547,8 +531,6 @@ class ContactStage:
                     ball_anchor[f, k] = ft.ball_anchor
                 else:
                     want = here
-                if not released:
-                    ft.carry = [want[i] - here[i] for i in range(3)]
                 ft.shown = want
                 # a planted foot stands where it stands, not quite where its INS is: that offset is
                 # carried into the swing and let go over it, so the foot leaves without a jump
@@ -557,7 +539,7 @@ class ContactStage:
                     ft.ins_off = [want[0] - at[0], want[2] - at[1]]
                 else:
                     ft.ins_off = [ft.ins_off[0] * off_decay, ft.ins_off[1] * off_decay]
-                if w > 0.0 or g > 0.0 or want != here:
+                if w > 0.0 or g > 0.0:
                     want_world[f, k] = want
                     active[f, k] = True
             if weights[0] > 0.0 or weights[1] > 0.0:

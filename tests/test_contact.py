@@ -140,39 +140,6 @@ def test_eased_lock_has_no_pop_even_when_the_model_foot_hovers():
     assert np.abs(np.diff(moved)).max() < 0.05  # never more than a fraction of the 7 cm offset per frame
 
 
-def test_a_released_foot_leaves_at_the_models_speed_and_its_offset_is_let_go():
-    """The model's foot 12 cm behind where the stage planted it at toe-off: released, it moves with
-    the model's foot at once, the offset let go by release_decay a frame; easing the lock out instead
-    holds it back, and it catches up faster than it would ever move."""
-    clip = synthetic.make_clip(6.0, 11, segments=[("walk", 6.0)])
-    j = clip.joints.astype(np.float64).copy()
-    fwd = np.diff(j[:, 0, [0, 2]], axis=0).mean(axis=0)
-    fwd /= np.linalg.norm(fwd)
-    j[:, 3, [0, 2]] -= 0.12 * fwd  # the left foot trails
-    j[:, 4, [0, 2]] -= 0.12 * fwd
-    motion = _motion(j)
-    carry = contact.apply_contact(motion, clip.insole)
-    eased = contact.apply_contact(motion, clip.insole, params=contact.ContactParams(release_decay=0.0))
-    stance = contact.stance_mask(clip.insole)[:, 0]
-    lifts = np.nonzero(stance[:-1] & ~stance[1:])[0] + 1
-    assert len(lifts) >= 4
-
-    def steps(m: Motion) -> np.ndarray:
-        a = m.global_joints[:, 3].astype(np.float64)
-        return np.linalg.norm(np.diff(a, axis=0), axis=1)
-
-    own = steps(motion)
-    worst_carry = max(float((steps(carry) - own)[f - 1:f + 6].max()) for f in lifts[1:-1])
-    worst_eased = max(float((steps(eased) - own)[f - 1:f + 6].max()) for f in lifts[1:-1])
-    assert worst_carry < 0.6 * worst_eased
-    # 12 frames into the swing the foot is the model's again (relative to the root)
-    rel_c, rel_m = carry.relative_joints.astype(np.float64), motion.relative_joints.astype(np.float64)
-    for f in lifts[1:-1]:
-        if not stance[f:f + 14].any():
-            assert np.linalg.norm(rel_c[f + 12, 2] - rel_m[f + 12, 2]) < 0.12 * 0.8 ** 8
-    assert np.abs(np.diff(carry.lock[:, 0].astype(np.float64))).max() <= 0.85  # the recorded lock still eases
-
-
 def test_causal_chunks_equal_offline(walk):
     clip, truth, motion = walk
     loads = contact.foot_loads(clip.insole)

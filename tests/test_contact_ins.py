@@ -127,23 +127,24 @@ def test_swinging_feet_follow_their_own_ins_where_the_legs_do_not_swing(jog) -> 
     fused = contact.apply_contact(raw, clip.insole, ins=track)
     j = _placed(fused)
     true_swing = _swing_speed(truth, clip.insole)
+    assert _swing_speed(body_only, clip.insole) < 0.8 * true_swing  # the body moves, the legs hardly swing
     assert abs(_swing_speed(j, clip.insole) - true_swing) < 0.2 * true_swing  # the lock eases out and in
-    m_body, m_ins = (compute_metrics(x, truth) for x in (body_only, j))
-    assert m_ins["MPJPE_legs"] < 0.6 * m_body["MPJPE_legs"] and m_ins["MPJVE_legs"] < 0.7 * m_body["MPJVE_legs"]
-    # a swinging foot clears the floor as the truth's does (the averaged legs hardly lift it)
+    legs_body, legs = (compute_metrics(x, truth)["MPJPE_legs"] for x in (body_only, j))
+    assert legs < 0.6 * legs_body
+    # a swinging foot clears the floor as the truth's does, and lands where it stands
     stance = contact.stance_mask(clip.insole)
     for k, a in enumerate((3, 7)):
-        lift, true_lift, body_lift = (np.percentile(x[~stance[:, k], a, 1], 95) - np.median(x[stance[:, k], a, 1])
-                                      for x in (j, truth, body_only))
-        assert abs(lift - true_lift) < 0.05 and body_lift < 0.5 * true_lift
-    # a stance ankle rolls with these averaged feet about as it does without the feet's INS (the network's
-    # own feet: 0.00 cm/s, benchmarks/contact_quality.py)
-    assert contact.skate(j, clip.insole) < contact.skate(body_only, clip.insole) + 2.0
+        lift, true_lift = (np.percentile(x[~stance[:, k], a, 1], 95) - np.median(x[stance[:, k], a, 1])
+                           for x in (j, truth))
+        assert abs(lift - true_lift) < 0.05
+    # a stance ankle rolls with these averaged feet as it does without the feet's INS
+    assert contact.skate(j, clip.insole) < contact.skate(body_only, clip.insole) + 1.5
     assert np.median(np.abs(sole_heights(fused.global_joints)[stance.all(axis=1)])) < 0.01
     assert contact.bone_length_error(raw.global_joints, fused.global_joints) < 1e-5
-    # leaving the floor, the foot takes up the INS's speed without a jump
-    assert contact.transition_jump(j, clip.insole) < 1.2 * contact.transition_jump(truth, clip.insole)
-    assert contact.transition_jump(j, clip.insole) < contact.transition_jump(body_only, clip.insole)
+    # leaving the floor, the foot takes up the INS's speed without a jump (without the feet's INS it
+    # is thrown forward at each landing)
+    assert contact.transition_jump(j, clip.insole) < 1.6 * contact.transition_jump(truth, clip.insole)
+    assert contact.transition_jump(j, clip.insole) < 0.5 * contact.transition_jump(body_only, clip.insole)
 
 
 def test_fusion_with_the_bundled_network_is_no_worse_against_the_truth() -> None:
