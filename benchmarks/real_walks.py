@@ -6,8 +6,10 @@
 Each export is replayed as `s2m replay` reads it (`load_input`: the replay's frame pipeline), then
 reconstructed with --steps respaced DDPM steps per seed, as the network gives it ("raw") and after
 the contact stage without the insoles' INS ("stage", what `--contact on` and a live `s2m run`
-give) and with it ("stage+ins", the default `s2m replay` output of an export). Targets are judged on
-"stage": the model's own motion. Per recording (means over the seeds):
+give) and with it ("stage+ins", the default `s2m replay` output of an export: the root and the
+swinging feet from the insoles' own INS). Targets are judged on both: "stage+ins" is what a user
+replaying an export gets, "stage" what the network's own legs give (live, an .npz). Per recording
+(means over the seeds):
 - swing / stance foot speed: median horizontal ankle speed (cm/s) over the frames where the foot's
   force is below / above 15 % of its 95th percentile (stance = `contact.stance_mask`), walking only
   (within 1 s of a stance start or end of either foot);
@@ -147,23 +149,24 @@ def summarize(rows: List[Dict[str, object]], labels: Sequence[str]) -> List[str]
                              f"{row['insoles_m']:.2f} | {f['path_ratio']:.2f} | {f['speed']:.2f} "
                              f"({row['insoles_speed']:.2f}) |")
     for label in labels:
-        for row in rows:
-            if row["pace"] != "normal":
-                continue
-            f = row[f"{label}/stage"]
-            assert isinstance(f, dict)
-            checks = [("swing speed >= 150 cm/s", f["swing_cm_s"] >= SWING_TARGET),
-                      ("agreement >= 75 %", f["agreement"] >= AGREE_TARGET),
-                      ("drift <= 5 cm", f["drift_cm"] <= DRIFT_TARGET),
-                      ("root path within 15 %", abs(f["path_ratio"] - 1.0) <= PATH_TOLERANCE)]
-            verdicts = ", ".join(f"{n}: {'PASS' if ok else 'MISS'}" for n, ok in checks)
-            lines.append(f"{label} on {row['file']}: {verdicts}")
-        paced = sorted((PACES.index(str(r["pace"])), r) for r in rows if r["pace"] in PACES)
-        if len(paced) >= 2:
-            speeds = [r[f"{label}/stage"]["speed"] for _, r in paced]  # type: ignore[index]
-            ordered = all(a < b for a, b in zip(speeds, speeds[1:]))
-            names = " < ".join(f"{r['pace']} {s:.2f} m/s" for (_, r), s in zip(paced, speeds))
-            lines.append(f"{label} pace ranking: {names}: {'PASS' if ordered else 'MISS'}")
+        for output in ("stage+ins", "stage"):
+            for row in rows:
+                if row["pace"] != "normal":
+                    continue
+                f = row[f"{label}/{output}"]
+                assert isinstance(f, dict)
+                checks = [("swing speed >= 150 cm/s", f["swing_cm_s"] >= SWING_TARGET),
+                          ("agreement >= 75 %", f["agreement"] >= AGREE_TARGET),
+                          ("drift <= 5 cm", f["drift_cm"] <= DRIFT_TARGET),
+                          ("root path within 15 %", abs(f["path_ratio"] - 1.0) <= PATH_TOLERANCE)]
+                verdicts = ", ".join(f"{n}: {'PASS' if ok else 'MISS'}" for n, ok in checks)
+                lines.append(f"{label} {output} on {row['file']}: {verdicts}")
+            paced = sorted((PACES.index(str(r["pace"])), r) for r in rows if r["pace"] in PACES)
+            if len(paced) >= 2:
+                speeds = [r[f"{label}/{output}"]["speed"] for _, r in paced]  # type: ignore[index]
+                ordered = all(a < b for a, b in zip(speeds, speeds[1:]))
+                names = " < ".join(f"{r['pace']} {s:.2f} m/s" for (_, r), s in zip(paced, speeds))
+                lines.append(f"{label} {output} pace ranking: {names}: {'PASS' if ordered else 'MISS'}")
     return lines
 
 
