@@ -16,6 +16,9 @@ REPO = Path(__file__).resolve().parent.parent
 os.environ.setdefault("S2M_THREADS", str(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                                          else os.cpu_count() or 1))
 SHARED = Path(os.environ.get("S2M_SHARED", REPO.parent / "shared"))
+# How much longer than here a subprocess may take to answer: Python and NumPy start ~10x slower under
+# qemu-user emulation (tools/arm64_check.sh sets it), so waits sized for a real CPU would time out.
+SLOWDOWN = max(1.0, float(os.environ.get("S2M_TEST_SLOWDOWN", "1") or 1))
 
 
 def _missing(reason: str) -> None:

@@ -28,6 +28,7 @@ from typing import Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
 import pytest
+from conftest import SLOWDOWN
 
 from s2m_embedded import ring
 from s2m_embedded.errors import S2MError
@@ -200,6 +201,7 @@ class Child:
 
     def expect(self, timeout: float = 20.0) -> str:
         try:
+            timeout *= SLOWDOWN
             line = self.lines.get(timeout=timeout)
         except queue.Empty:
             raise AssertionError(
@@ -213,7 +215,7 @@ class Child:
         self.proc.stdin.flush()
 
     def finish(self, timeout: float = 60.0) -> int:
-        rc = self.proc.wait(timeout=timeout)
+        rc = self.proc.wait(timeout=timeout * SLOWDOWN)
         time.sleep(0.05)  # let the pump threads drain
         return rc
 
@@ -500,7 +502,7 @@ def test_other_process_readers_neither_unlink_nor_warn(ring_name: str) -> None:
                 [sys.executable, str(HERE), "attach", ring_name, *how.split()],
                 capture_output=True,
                 text=True,
-                timeout=30,
+                timeout=30 * SLOWDOWN,
             )
             assert proc.returncode == 0 and proc.stdout.strip() == "attached", proc.stderr
             assert "leaked" not in proc.stderr and "resource_tracker" not in proc.stderr, proc.stderr
@@ -679,7 +681,7 @@ def test_c_reader_follows_a_live_writer(ring_name: str, children: List[Child], t
     try:
         time.sleep(0.2)  # let it attach
         writer.send("go")
-        out, _ = reader.communicate(timeout=60)
+        out, _ = reader.communicate(timeout=60 * SLOWDOWN)
     finally:
         if reader.poll() is None:
             reader.kill()
@@ -734,7 +736,7 @@ def test_tail_count_and_no_follow(ring_name: str, children: List[Child]) -> None
     writer.send("go")
     assert writer.expect() == "written"
     dump = subprocess.run(
-        [*S2M, "tail", ring_name, "--no-follow"], capture_output=True, text=True, timeout=30
+        [*S2M, "tail", ring_name, "--no-follow"], capture_output=True, text=True, timeout=30 * SLOWDOWN
     )
     assert dump.returncode == 0, dump.stderr
     assert [json.loads(x)["seq"] for x in dump.stdout.splitlines()] == list(range(36, 100))
@@ -742,7 +744,7 @@ def test_tail_count_and_no_follow(ring_name: str, children: List[Child]) -> None
         [*S2M, "tail", "/" + ring_name, "--from-start", "-n", "3", "--decimals", "1"],
         capture_output=True,
         text=True,
-        timeout=30,
+        timeout=30 * SLOWDOWN,
     )
     assert first3.returncode == 0, first3.stderr
     assert [json.loads(x)["seq"] for x in first3.stdout.splitlines()] == [36, 37, 38]
@@ -751,7 +753,7 @@ def test_tail_count_and_no_follow(ring_name: str, children: List[Child]) -> None
 
 
 def test_tail_errors_are_one_line(ring_name: str, children: List[Child]) -> None:
-    missing = subprocess.run([*S2M, "tail", ring_name], capture_output=True, text=True, timeout=30)
+    missing = subprocess.run([*S2M, "tail", ring_name], capture_output=True, text=True, timeout=30 * SLOWDOWN)
     assert missing.returncode == 2 and missing.stdout == ""
     assert missing.stderr.count("\n") == 1 and "does not exist" in missing.stderr
     # A writer killed mid-stream never closes the ring: tail must notice and not hang.

@@ -56,7 +56,7 @@ rm -rf "$ROOT/s2m"; mkdir -p "$ROOT/s2m"
 (cd "$REPO" && git ls-files -co --exclude-standard -z | tar --null -T - -cf -) | tar -xf - -C "$ROOT/s2m"
 
 in_root() { chroot "$ROOT" /usr/bin/env -i HOME=/root PATH=/usr/local/bin:/usr/bin:/bin QEMU_CPU="$CPU" \
-    PYTHONPATH=/s2m S2M_THREADS="${S2M_THREADS:-}" LANG=C.UTF-8 PIP_CERT=/etc/ssl/certs/s2m-host-ca.crt bash -c "cd /s2m && $*"; }
+    PYTHONPATH=/s2m S2M_THREADS="${S2M_THREADS:-}" S2M_TEST_SLOWDOWN="${S2M_TEST_SLOWDOWN:-10}" LANG=C.UTF-8 PIP_CERT=/etc/ssl/certs/s2m-host-ca.crt bash -c "cd /s2m && $*"; }
 
 if [ ! -x "$ROOT/opt/wheel/bin/python" ]; then
     say "venv with NumPy's PyPI wheel"
@@ -85,6 +85,6 @@ if a.shape != b.shape:
     sys.exit(f"pose shapes differ: host {a.shape}, arm64 {b.shape}")
 print(f"arm64 against host: max joint difference {np.abs(a - b).max():.3g} m over {a.shape[0]} frames")
 PY
-    in_root "timeout 1800 $py -m pytest -q -p no:cacheprovider $TESTS 2>&1 | tail -5" || status=1
+    in_root "timeout 1800 $py -m pytest -q -rfE -p no:cacheprovider $TESTS 2>&1 | tail -25" || status=1
 done
 exit $status
