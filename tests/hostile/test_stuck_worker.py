@@ -11,7 +11,7 @@ import crafted
 import pytest
 
 SCRIPT = r"""
-import json, os, signal, sys, threading, time, warnings
+import json, os, signal, sys, time, warnings
 import numpy as np
 from s2m_embedded import load_model
 from s2m_embedded.sequence import reconstruct
@@ -22,7 +22,7 @@ if pool is None or not pool.children:
 pid = pool.children[0].pid
 frames = (np.random.default_rng(0).random((400, 50)) * 3).astype(np.float32)
 t0 = time.monotonic(); reconstruct(m, frames, steps=2); normal = time.monotonic() - t0
-threading.Timer(0.2, os.kill, (pid, signal.SIGSTOP)).start()
+os.kill(pid, signal.SIGSTOP)  # stopped before the call: it is sure to be waited for, however fast the call
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     t0 = time.monotonic(); out = reconstruct(m, frames, steps=6); stuck = time.monotonic() - t0
