@@ -26,8 +26,7 @@ only), flat foot (both) and push-off (toes only) are told apart. From that:
   is 0 the stage is exactly the one without it.
 - swinging feet from the insoles' INS (`InsTrack.foot_rel`, offline only): where each foot's own INS
   is trusted, an unlocked foot's ankle is where the root, the network's mean ankle spacing and the
-  INS's place of that foot against the body put it (at least as high as the INS lifts it), its foot
-  bone pitched as the INS pitches (`InsTrack.foot_pitch`, eased in as the lock eases out), so it
+  INS's place of that foot against the body put it (at least as high as the INS lifts it), so it
   swings as far and as fast as the measured foot; its new anchors are placed where that lands it. The
   offset between where a planted foot stood and where its INS puts it is carried into the swing and
   let go over it (`off_decay` a frame), so the foot leaves the floor without a jump.

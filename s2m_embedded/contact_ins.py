@@ -28,8 +28,7 @@ root follows the planted feet, and the path's turns are the INS's heading change
 
 - each foot against the body (`foot_rel`, `foot_oscillation`): each foot's INS path less the mean of
   both, with its drift (a random walk of stride errors) taken out by a centred moving average over
-  `oscillation_s`; its height above its stances (`foot_height`) and its pitch against them
-  (`foot_pitch`: the IMU x axis's elevation, 0 flat on the floor). The stage swings an unlocked
+  `oscillation_s`; and its height above its stances (`foot_height`). The stage swings an unlocked
   foot by these where both feet are trusted (`foot_weight`).
 
 `ContactStage` stays causal given the per-frame steps: offline they come from the whole recording

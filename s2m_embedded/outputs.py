@@ -37,8 +37,8 @@ line has "contact": [lh, lt, rh, rt] and "lock": [l, r]. When the insoles' INS g
 into each frame, x and z, metres) and `ins_weight` [F] float64 (0..1, how much of it was taken), and
 for the swinging feet `ins_foot_rel` [F, 2, 2] float64 (each foot's INS place against the body, x and
 z, metres, L then R), `ins_foot_height` [F, 2] float64 (its height above its stances, metres) and
-`ins_foot_weight` [F, 2] float64 (0..1), `ins_foot_pitch` [F, 2] float64 (radians, toe up > 0, against
-its stances), so a replay of the `.npz`, which has no device-rate samples, makes the same poses.
+`ins_foot_weight` [F, 2] float64 (0..1), so a replay of the `.npz`, which has no device-rate samples,
+makes the same poses.
 """
 from __future__ import annotations
 
