@@ -297,31 +297,6 @@ class ContactStage:
             return None
         return step.tolist(), height.tolist(), weight.tolist()
 
-    def _swing_pitch(self, start: int, rel: np.ndarray, lock: np.ndarray) -> Optional[Tuple[np.ndarray, np.ndarray]]:
-        """The foot bone's pitch [n, 2] a swinging foot takes from its INS (the flat foot's pitch plus the
-        INS's pitch against its stances) and its weight [n, 2]: the INS's weight where the lock is off,
-        easing in as the lock eases out; None without it."""
-        ins = self.ins
-        if ins is None or ins.foot_pitch is None or ins.foot_weight is None or self.geometry is None:
-            return None
-        n = len(rel)
-        idx = np.arange(start, start + n)
-        inside = (idx >= 0) & (idx < len(ins))
-        delta = np.zeros((n, 2))
-        weight = np.zeros((n, 2))
-        delta[inside] = ins.foot_pitch[idx[inside]]
-        weight[inside] = ins.foot_weight[idx[inside]]
-        weight *= 1.0 - np.asarray(lock, np.float64)
-        if not weight.any():
-            return None
-        geo = self.geometry
-        target = np.empty((n, 2))
-        for k, (_, _, ankle, toe) in enumerate(LEGS):
-            length = np.linalg.norm(rel[:, toe - 1] - rel[:, ankle - 1], axis=-1)
-            flat = np.arctan2(geo.heel[1] - geo.ball[1], length + geo.ball[0] - geo.heel[0])
-            target[:, k] = flat + delta[:, k]
-        return target, weight
-
     def _reference(self, loads: np.ndarray) -> np.ndarray:
         if self.reference is not None:
             return self.reference
@@ -367,8 +342,7 @@ class ContactStage:
         swing = self._swing(motion.start, n)
         contact, lock, root, want, active, toe_w, ball_anchor = self._run(rel, heel, ball, model_root, ld, ref,
                                                                           guided, swing)
-        pitch = self._swing_pitch(motion.start, rel, lock)
-        new_rel = _pin_legs(rel, root, active, want, toe_w, ball_anchor, self.geometry, pitch)
+        new_rel = _pin_legs(rel, root, active, want, toe_w, ball_anchor, self.geometry)
         guiding = self.ins is not None and float(np.max(self.ins.weight, initial=0.0)) > 0.0
         return _with_contact(motion, root, new_rel, contact, lock, "ins" if guiding else "on")
 
@@ -719,11 +693,9 @@ def two_bone_ik(hip: np.ndarray, knee: np.ndarray, ankle: np.ndarray, target: np
 
 
 def _pin_legs(rel: np.ndarray, root: np.ndarray, active: np.ndarray, want: np.ndarray,
-              toe_w: np.ndarray, ball_anchor: np.ndarray, geo: FootGeometry,
-              pitch: Optional[Tuple[np.ndarray, np.ndarray]] = None) -> np.ndarray:
-    """Relative joints with each active leg reaching its ankle's place `want` (world), a loaded ball
-    turned onto its anchor and, with `pitch` (target [n, 2], weight [n, 2]), the foot bone turned in its
-    vertical plane towards the target pitch (vectorised over frames)."""
+              toe_w: np.ndarray, ball_anchor: np.ndarray, geo: FootGeometry) -> np.ndarray:
+    """Relative joints with each active leg reaching its ankle's place `want` (world) and a loaded ball
+    turned onto its anchor (vectorised over frames)."""
     out = rel.copy()
     side = rel[:, 0] - rel[:, 4]  # LeftUpLeg - RightUpLeg
     forward, _ = _unit(np.cross(side, _UP))
@@ -741,12 +713,6 @@ def _pin_legs(rel: np.ndarray, root: np.ndarray, active: np.ndarray, want: np.nd
         phi = np.arctan2(np.sum(q * nrm, -1), np.sum(q * u, -1)) - np.arctan2(geo.ball[1], along)
         phi = toe_w[f, k] * np.arctan2(np.sin(phi), np.cos(phi))
         u2 = np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * nrm
-        if pitch is not None:
-            target, weight = pitch[0][f, k], pitch[1][f, k]
-            u3, n3 = foot_frames(np.zeros_like(u2), u2)
-            now = np.arctan2(u3[:, 1], np.hypot(u3[:, 0], u3[:, 2]))
-            turn = weight * (target - now)
-            u2 = np.cos(turn)[:, None] * u3 + np.sin(turn)[:, None] * n3
         out[f, knee - 1] = new_knee
         out[f, ankle - 1] = new_ankle
         out[f, toe - 1] = new_ankle + length[:, None] * u2

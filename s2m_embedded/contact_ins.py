@@ -79,7 +79,6 @@ class InsTrack:
     foot_rel: Optional[np.ndarray] = None  # [F, 2, 2] L then R
     foot_height: Optional[np.ndarray] = None  # [F, 2] m above the floor level of its stances, >= 0
     foot_weight: Optional[np.ndarray] = None  # [F, 2] 0..1, eased coverage of each foot alone
-    foot_pitch: Optional[np.ndarray] = None  # [F, 2] rad, the foot's pitch against its stances (toe up > 0)
 
     def __len__(self) -> int:
         return len(self.step)
@@ -100,21 +99,17 @@ class InsTrack:
         out = {"ins_step": self.step, "ins_weight": self.weight}
         if self.foot_rel is not None and self.foot_height is not None and self.foot_weight is not None:
             out.update(ins_foot_rel=self.foot_rel, ins_foot_height=self.foot_height, ins_foot_weight=self.foot_weight)
-            if self.foot_pitch is not None:
-                out["ins_foot_pitch"] = self.foot_pitch
         return out
 
     @classmethod
     def recorded(cls, step: np.ndarray, weight: np.ndarray, foot_rel: Optional[np.ndarray] = None,
-                 foot_height: Optional[np.ndarray] = None, foot_weight: Optional[np.ndarray] = None,
-                 foot_pitch: Optional[np.ndarray] = None) -> InsTrack:
+                 foot_height: Optional[np.ndarray] = None, foot_weight: Optional[np.ndarray] = None) -> InsTrack:
         """The guide an output `.npz` carries (outputs.py: ins_step, ins_weight, ins_foot_*)."""
         def f64(a: Optional[np.ndarray]) -> Optional[np.ndarray]:
             return None if a is None else np.asarray(a, np.float64)
         return cls(step=np.asarray(step, np.float64), weight=np.asarray(weight, np.float64),
                    distance_m=float("nan"), strides=0, rejected=0, yaw_deg={}, agreement={},
-                   foot_rel=f64(foot_rel), foot_height=f64(foot_height), foot_weight=f64(foot_weight),
-                   foot_pitch=f64(foot_pitch))
+                   foot_rel=f64(foot_rel), foot_height=f64(foot_height), foot_weight=f64(foot_weight))
 
 
 def _stride_ok(track, events, params: InsParams) -> np.ndarray:
@@ -174,7 +169,6 @@ def ins_track(report: GaitReport, frame_t: np.ndarray, frame_features: np.ndarra
         raise S2MError(f"INS guide: {F} frame times but features of shape {list(x.shape)}")
     steps = np.zeros((2, F, 2))
     heights = np.zeros((2, F))
-    pitches = np.zeros((2, F))
     covered = np.zeros((2, F), bool)
     strides = rejected = 0
     yaw_deg: Dict[str, float] = {}
@@ -208,7 +202,6 @@ def ins_track(report: GaitReport, frame_t: np.ndarray, frame_features: np.ndarra
         cov[0] = False
         covered[k] = cov
         heights[k] = _height_above_stances(track, t)
-        pitches[k] = _pitch_against_stances(track, t)
     for s in segments:  # nothing is integrated across a clock gap
         if 0 <= s < F:
             covered[:, s] = False
@@ -221,23 +214,7 @@ def ins_track(report: GaitReport, frame_t: np.ndarray, frame_features: np.ndarra
     return InsTrack(step=step, weight=weight,
                     distance_m=float(report.walking_distance_m), strides=strides, rejected=rejected,
                     yaw_deg=yaw_deg, agreement=agreement, foot_rel=foot_rel,
-                    foot_height=np.where(foot_weight > 0, heights.T, 0.0), foot_weight=foot_weight,
-                    foot_pitch=np.where(foot_weight > 0, pitches.T, 0.0))
-
-
-def _pitch_against_stances(track, t: np.ndarray) -> np.ndarray:
-    """[F] a foot's pitch at times t (rad, toe up > 0: the elevation of the IMU's x axis, which runs
-    along the insole) less the line through its mean pitch in its ZUPT intervals, so 0 is the foot
-    flat on the floor whatever the shoe's heel drop; within +-pi/2."""
-    q = np.asarray(track.quat, np.float64)
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    pitch = np.arcsin(np.clip(2.0 * (x * y + w * z), -1.0, 1.0))  # world Y of the rotated local x axis
-    zs = track.zupt
-    if not len(zs):
-        return np.zeros(len(t))
-    mid = np.array([0.5 * (track.t_s[a] + track.t_s[b]) for a, b in zs])
-    level = np.array([float(np.mean(pitch[a:b + 1])) for a, b in zs])
-    return np.clip(np.interp(t, track.t_s, pitch) - np.interp(t, mid, level), -0.5 * np.pi, 0.5 * np.pi)
+                    foot_height=np.where(foot_weight > 0, heights.T, 0.0), foot_weight=foot_weight)
 
 
 def foot_oscillation(steps: np.ndarray, on: np.ndarray, window: int) -> tuple:

@@ -51,7 +51,7 @@ class ReplayInput:
     ins_step: Optional[np.ndarray] = None
     ins_weight: Optional[np.ndarray] = None
     # ... and its feet's (ins_foot_rel [F, 2, 2], ins_foot_height [F, 2], ins_foot_weight [F, 2]), or None
-    ins_feet: Optional[Tuple[np.ndarray, ...]] = None  # and ins_foot_pitch [F, 2] when it was written
+    ins_feet: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None
 
     @property
     def clock_gaps(self) -> int:
@@ -71,7 +71,7 @@ def _is_session_file(path: Path) -> bool:
 
 def _load_npz(path: Path) -> ReplayInput:
     data = bounded.read_npz(path, MAX_NPZ_INPUT_BYTES, ".npz recording", dtypes="biufU")
-    for key in ("insole", "joints", "t", "flags", "ins_step", "ins_weight", *FOOT_GUIDE, "ins_foot_pitch"):
+    for key in ("insole", "joints", "t", "flags", "ins_step", "ins_weight", *FOOT_GUIDE):
         if key in data and data[key].dtype.kind not in "biuf":
             raise S2MError(f"{path}: '{key}' holds {data[key].dtype} values, numbers expected")
     if "insole" not in data:
@@ -114,12 +114,6 @@ def _load_npz(path: Path) -> ReplayInput:
             raise S2MError(f"{path}: 'ins_foot_rel' must be finite metres (at most 5), 'ins_foot_height' "
                            "0..1 m and 'ins_foot_weight' within 0..1")
         result.ins_feet = (rel, height, weight)
-        if "ins_foot_pitch" in data:
-            pitch = np.asarray(data["ins_foot_pitch"], np.float64)
-            if pitch.shape != (F, 2) or not np.isfinite(pitch).all() or np.abs(pitch).max(initial=0) > np.pi / 2:
-                raise S2MError(f"{path}: 'ins_foot_pitch' {list(pitch.shape)}: [{F}, 2] finite radians within "
-                               "+-pi/2 expected")
-            result.ins_feet = (rel, height, weight, pitch)
     return result
 
 

@@ -137,15 +137,6 @@ def test_swinging_feet_follow_their_own_ins_where_the_legs_do_not_swing(jog) -> 
         lift, true_lift = (np.percentile(x[~stance[:, k], a, 1], 95) - np.median(x[stance[:, k], a, 1])
                            for x in (j, truth))
         assert abs(lift - true_lift) < 0.05
-    # ... and pitches as the truth's does: toes down at push-off, up before heel strike (the INS's pitch)
-    def pitch(x: np.ndarray, a: int) -> np.ndarray:
-        v = x[:, a + 1] - x[:, a]
-        return np.arctan2(v[:, 1], np.hypot(v[:, 0], v[:, 2]))
-
-    for k, a in enumerate((3, 7)):
-        swing = ~stance[:, k]
-        err_ins, err_body = (np.sqrt(np.mean((pitch(x, a) - pitch(truth, a))[swing] ** 2)) for x in (j, body_only))
-        assert err_ins < np.radians(10.0) and err_ins < 0.5 * err_body
     # a stance ankle rolls with these averaged feet as it does without the feet's INS
     assert contact.skate(j, clip.insole) < contact.skate(body_only, clip.insole) + 1.5
     assert np.median(np.abs(sole_heights(fused.global_joints)[stance.all(axis=1)])) < 0.01
