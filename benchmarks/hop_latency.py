@@ -13,7 +13,8 @@
    reading the ring (every 2 ms). A pose's latency is the time it was first seen in the ring less
    the time the simulator sent the sample that completed its 30 Hz frame (on each side the first
    sample at or after the frame's time, the later of the two sides). The first window's W frames
-   (which wait for a whole window) are left out. Keeping up: the latency of the last third of
+   (which wait for a whole window) are left out, and so are the last hop frames, which the session
+   emits once its input has stopped (--idle-exit 2), not live. Keeping up: the latency of the last third of
    the run against the first third (a growing backlog shows as a growing latency).
 3. quality: the bundled demo model on held-out synthetic clips (s2m_embedded.demo seeds), each
    hop and step count: MPJPE_legs, MPJVE_legs (metrics.py), jitter (mean per-frame acceleration
@@ -139,13 +140,16 @@ def live_latency(bundle: Path, hop: int, steps: int, seconds: float, work: Path)
     in_ring = np.array([w for _, w in seen])
     completed = np.max([wall[np.minimum(np.searchsorted(t, t_pose, side="left"), len(t) - 1)]
                         for t, wall in sends.values()], axis=0)
-    latency = (in_ring - completed)[100:]  # the first window's W = 100 frames left out
+    # the first window's W = 100 frames left out, and the last `hop` ones: the session emits them when
+    # its input has gone idle (--idle-exit), not when a window falls due
+    latency = (in_ring - completed)[100:max(100, len(in_ring) - hop)]
     summary = [line for line in err.splitlines() if "frame-to-pose latency" in line or "stopped" in line]
     if len(latency) < 6:
         return {"hop": hop, "steps": steps, "poses": len(seen), "error": err.strip().splitlines()[-3:]}
     third = len(latency) // 3
     return {"hop": hop, "steps": steps, "poses": len(seen), "seconds": seconds,
             "mean_s": float(latency.mean()), "max_s": float(latency.max()), "p95_s": float(np.quantile(latency, 0.95)),
+            "p99_s": float(np.quantile(latency, 0.99)), "over_0.5_s": int((latency > 0.5).sum()),
             "first_third_mean_s": float(latency[:third].mean()), "last_third_mean_s": float(latency[-third:].mean()),
             "run_summary": summary}
 
