@@ -137,7 +137,12 @@ class _Signals:
 def run(args: argparse.Namespace) -> int:
     signals = _Signals()
     try:
-        return _run(args, signals)
+        rc = _run(args, signals)
+        if signals.pending:
+            name = signal.Signals(signals.pending[0]).name
+            print(f"s2m replay: stopped by {name} after the outputs were complete", file=sys.stderr)
+            return 128 + signals.pending[0]
+        return rc
     except Stopped as e:
         print(f"s2m replay: stopped by {signal.Signals(e.signum).name}: no output written", file=sys.stderr)
         return 128 + e.signum
@@ -241,4 +246,7 @@ def _run(args: argparse.Namespace, signals: _Signals) -> int:
         print(json.dumps({"metrics": result.metrics}), file=sys.stdout)
     for p, reason in result.failed.items():
         print(f"s2m replay: error: output {p} failed ({reason}); the other outputs were written", file=err)
+    # the model's worker processes are stopped and reaped as this frame goes: a signal then is kept
+    # for run(), not raised inside that clean-up
+    signals.deferred = True
     return 1 if result.failed else 0

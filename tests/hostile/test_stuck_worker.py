@@ -106,9 +106,11 @@ def test_replay_ends_on_sigterm_with_a_stopped_worker_and_leaves_no_output(tmp_p
 
     if (os.cpu_count() or 1) < 2:
         pytest.skip("one core: the model runs no worker processes")
-    recording = synthetic_recording(tmp_path / "walk.txt", seconds=60.0)  # minutes of windows at 10 steps
+    # 35 windows at 100 steps: tens of seconds even on a fast machine (at 10 steps one took 2.2 s,
+    # over before the signal came)
+    recording = synthetic_recording(tmp_path / "walk.txt", seconds=60.0)
     outs = [tmp_path / f"poses.{ext}" for ext in ("npz", "jsonl", "bvh")]
-    replay = subprocess.Popen([sys.executable, "-m", "s2m_embedded.cli", "replay", str(recording), "--steps", "10",
+    replay = subprocess.Popen([sys.executable, "-m", "s2m_embedded.cli", "replay", str(recording), "--steps", "100",
                                *[a for p in outs for a in ("-o", str(p))]], stderr=subprocess.PIPE, text=True,
                               cwd=crafted.REPO)
     try:
