@@ -35,11 +35,28 @@ def chromium() -> Optional[str]:
 
 
 class Browser:
+    """One Chromium process; a start whose pipe closes before it answers is retried (a fresh profile)."""
+
+    STARTS = 3
+
     def __init__(self) -> None:
         exe = chromium()
         if exe is None:
             raise RuntimeError("chromium not installed")
+        for attempt in range(1, self.STARTS + 1):
+            self._start(exe)
+            try:
+                self.send("Browser.getVersion", timeout=30)
+                return
+            except (RuntimeError, TimeoutError) as e:
+                log = self._log_tail()
+                self.close()
+                if attempt == self.STARTS:
+                    raise RuntimeError(f"chromium did not start in {self.STARTS} tries: {e}; log: {log}") from e
+
+    def _start(self, exe: str) -> None:
         self.profile = tempfile.mkdtemp(prefix="s2m-chromium-")
+        self._log = open(os.path.join(self.profile, "stderr.log"), "wb")
         to_child_r, self._to_child = os.pipe()
         self._from_child, from_child_w = os.pipe()
 
@@ -53,7 +70,7 @@ class Browser:
 
         self.proc = subprocess.Popen([exe, *FLAGS, f"--user-data-dir={self.profile}", "about:blank"],
                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.DEVNULL, preexec_fn=wire, close_fds=False)
+                                     stderr=self._log, preexec_fn=wire, close_fds=False)
         os.close(to_child_r)
         os.close(from_child_w)
         self._next_id = 0
@@ -61,6 +78,13 @@ class Browser:
         self._cond = threading.Condition()
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
+
+    def _log_tail(self) -> str:
+        try:
+            with open(os.path.join(self.profile, "stderr.log"), "rb") as f:
+                return f.read()[-600:].decode(errors="replace").strip() or "(empty)"
+        except OSError:
+            return "(none)"
 
     def _read(self) -> None:
         buf = b""
@@ -71,7 +95,8 @@ class Browser:
                 chunk = b""
             if not chunk:
                 with self._cond:
-                    self._replies[-1] = {"error": "browser closed the pipe"}
+                    self._replies[-1] = {"error": f"browser closed the pipe (exit {self.proc.poll()}); "
+                                                  f"its log ends: {self._log_tail()}"}
                     self._cond.notify_all()
                 return
             buf += chunk
@@ -124,6 +149,7 @@ class Browser:
                 os.close(fd)
             except OSError:
                 pass
+        self._log.close()
         shutil.rmtree(self.profile, ignore_errors=True)
 
 
