@@ -80,10 +80,11 @@ def real_sources(folder: Path) -> List[Source]:
             if not p.name.startswith("LICENSE")]
 
 
-def synthetic_sources(n: int, seconds: float, first_seed: int) -> List[Source]:
+def synthetic_sources(n: int, seconds: float, first_seed: int, field: bool = False) -> List[Source]:
     out = []
     for k in range(n):
-        clip = synthetic.make_clip(seconds, first_seed + k, segments=[("stand", 2.0), ("walk", seconds - 2.0)])
+        clip = synthetic.make_clip(seconds, first_seed + k, segments=[("stand", 2.0), ("walk", seconds - 2.0)],
+                                   field=field)
         out.append(Source(f"synthetic {first_seed + k}", list(clip.samples())))
     return out
 
@@ -162,28 +163,35 @@ def _f(v: float, digits: int = 2) -> str:
     return f"{v:.{digits}f}"
 
 
-def report(real: List[Source], syn: List[Source]) -> dict:
-    rf, sf = pooled_features(real), pooled_features(syn)
-    print(f"walking frames: real {len(rf) // 2} ({', '.join(s.name for s in real)}), synthetic {len(sf) // 2} "
-          f"({len(syn)} clips)\n")
-    table = feature_table(rf, sf)
-    print("| feature | real p5 / p50 / p95 | synthetic p5 / p50 / p95 | spread syn / real |")
-    print("|---|---|---|---|")
-    for row in table:
-        print(f"| {row['feature']} | {' / '.join(_f(v) for v in row['real'])} | "
-              f"{' / '.join(_f(v) for v in row['synthetic'])} | {_f(row['spread_ratio'])} |")
-    st_r, st_s = stance_figures(real), stance_figures(syn)
-    print("\n| per stance (median) | real | synthetic |\n|---|---|---|")
+def report(real: List[Source], sets: Dict[str, List[Source]]) -> dict:
+    rf = pooled_features(real)
+    sf = {name: pooled_features(syn) for name, syn in sets.items()}
+    names = list(sets)
+    print(f"walking frames: real {len(rf) // 2} ({', '.join(s.name for s in real)}), "
+          + ", ".join(f"{name} {len(sf[name]) // 2} ({len(sets[name])} clips)" for name in names) + "\n")
+    tables = {name: feature_table(rf, sf[name]) for name in names}
+    print("| feature (walking, both feet) | real p5 / p50 / p95 | "
+          + " | ".join(f"{name}: p5 / p50 / p95 (spread)" for name in names) + " |")
+    print("|---|---|" + "---|" * len(names))
+    for k, row in enumerate(tables[names[0]]):
+        cells = [f"{' / '.join(_f(v) for v in tables[n][k]['synthetic'])} ({_f(tables[n][k]['spread_ratio'])})"
+                 for n in names]
+        print(f"| {row['feature']} | {' / '.join(_f(v) for v in row['real'])} | " + " | ".join(cells) + " |")
+    st_r = stance_figures(real)
+    st_s = {name: stance_figures(sets[name]) for name in names}
+    print("\n| per stance (median) | real | " + " | ".join(names) + " |\n|---|---|" + "---|" * len(names))
     for key in ("stances", "stance_s", "first_peak_W", "first_peak_pct", "valley_W", "second_peak_W",
                 "second_peak_pct", "cop_10", "cop_50", "cop_90"):
-        print(f"| {key} | {_f(st_r[key])} | {_f(st_s[key])} |")
-    im_r, im_s = imu_figures(real), imu_figures(syn)
-    print("\n| device rate, world frame | real | synthetic |\n|---|---|---|")
+        print(f"| {key} | {_f(st_r[key])} | " + " | ".join(_f(st_s[n][key]) for n in names) + " |")
+    im_r = imu_figures(real)
+    im_s = {name: imu_figures(sets[name]) for name in names}
+    print("\n| device rate, world frame (X / Y up / Z) | real | " + " | ".join(names) + " |\n|---|---|"
+          + "---|" * len(names))
     for key in ("acc_std_stance", "acc_std_swing", "gyro_std_stance", "gyro_std_swing", "shock_g"):
         digits = 2 if key.startswith("acc") or key == "shock_g" else 0
         print(f"| {key} | {' / '.join(_f(v, digits) for v in im_r[key])} | "
-              f"{' / '.join(_f(v, digits) for v in im_s[key])} |")
-    return {"features": table, "stance": {"real": st_r, "synthetic": st_s}, "imu": {"real": im_r, "synthetic": im_s}}
+              + " | ".join(' / '.join(_f(v, digits) for v in im_s[n][key]) for n in names) + " |")
+    return {"features": tables, "stance": {"real": st_r, **st_s}, "imu": {"real": im_r, **im_s}}
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -192,6 +200,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--clips", type=int, default=6)
     p.add_argument("--seconds", type=float, default=40.0)
     p.add_argument("--first-seed", type=int, default=3000)
+    p.add_argument("--generator", choices=("nominal", "field", "both"), default="both",
+                   help="synthetic clips as the demo makes them (nominal), as training makes them "
+                        "(make_clip(field=True)), or both side by side")
     p.add_argument("--json")
     args = p.parse_args(argv)
     folder = Path(args.recordings)
@@ -199,7 +210,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if not real:
         print(f"domain_gap: no OpenGo exports (*.txt) in {folder}: pass --recordings DIR", file=sys.stderr)
         return 2
-    result = report(real, synthetic_sources(args.clips, args.seconds, args.first_seed))
+    sets = {}
+    if args.generator in ("nominal", "both"):
+        sets["nominal"] = synthetic_sources(args.clips, args.seconds, args.first_seed)
+    if args.generator in ("field", "both"):
+        sets["field"] = synthetic_sources(args.clips, args.seconds, args.first_seed, field=True)
+    result = report(real, sets)
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1))
     return 0

@@ -197,3 +197,40 @@ def test_train_demo_writes_the_authors_layout_and_a_bundle(tmp_path):
     assert [row["step"] for row in losses] == [1, 2, 3]
     model = load_model(bundle)
     assert model.normalizer.id == ref.normalizer.id and model.window == 20
+
+
+def test_train_demo_fine_tunes_a_bundle_keeping_its_weights_and_normalizer(tmp_path):
+    require_torch()
+    from s2m_embedded import bundle as bundle_format
+    from s2m_embedded.random_bundle import model_config, random_bundle
+
+    config = model_config(hidden_dim=16, transformer_d_ff=32, input_T=20, diffusion_T=20)
+    start = random_bundle(tmp_path / "start.s2m.npz", config, seed=3, random_normalizer=True)
+    # a random bundle's id is not the authors' hash of its statistics: give it the real one
+    from weights_tools.torch_reference import authors_normalizer_id
+    manifest, arrays = bundle_format.read(start)
+    import torch
+    stats = {k: torch.tensor(v, dtype=torch.float32) for k, v in manifest["normalizer"].items() if k != "id"}
+    manifest["normalizer"]["id"] = manifest["normalizer_id"] = authors_normalizer_id(stats)
+    bundle_format.write(start, {k: v for k, v in manifest.items() if k not in ("format", "version")}, arrays)
+
+    out, tuned = tmp_path / "model", tmp_path / "tuned.s2m.npz"
+    cmd = [sys.executable, "-m", "weights_tools.train_demo", "--out", str(out), "--bundle", str(tuned),
+           "--init-bundle", str(start), "--clips", "2", "--clip-seconds", "4", "--steps", "2", "--batch", "2",
+           "--hidden-dim", "16", "--d-ff", "32", "--window", "20", "--diffusion-T", "20", "--lr", "1e-12"]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    after_manifest, after = bundle_format.read(tuned)
+    assert after_manifest["normalizer_id"] == manifest["normalizer_id"]
+    assert after_manifest["normalizer"]["insoles_std"] == pytest.approx(manifest["normalizer"]["insoles_std"])
+    assert after_manifest["config"]["train_stage"] == 1
+    # at lr 1e-12 two Adam steps move nothing visible: every weight came through the round trip
+    for net in arrays:
+        assert set(after[net]) == set(arrays[net])
+        for key, value in arrays[net].items():
+            np.testing.assert_allclose(after[net][key], value, atol=1e-9, err_msg=f"{net}/{key}")
+    # another size is refused in one line
+    bad = cmd[:]
+    bad[bad.index("--hidden-dim") + 1] = "32"
+    proc = subprocess.run(bad, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "differ from this run's" in proc.stderr and "Traceback" not in proc.stderr

@@ -392,3 +392,59 @@ def test_recorded_frames_are_what_a_replay_of_the_samples_gives():
     np.testing.assert_allclose(full.joints_100[clip.frame_to_sample], full.joints, atol=0.03)
     assert np.array_equal(full.insole_100_imu_frame, clip.insole_100_imu_frame)  # the device's own readings
 
+
+
+# ----------------------------------------------------------------------------- field variations
+
+
+def _strikes(contact: np.ndarray) -> np.ndarray:
+    return np.flatnonzero(contact[1:] & ~contact[:-1]) + 1
+
+
+def test_field_clips_keep_the_nominal_person_and_vary_gait_and_insoles():
+    nominal, field = make_clip(20.0, 21), make_clip(20.0, 21, field=True)
+    # the field variations draw from their own stream: same person, same schedule kinds
+    assert field.height == nominal.height and field.mass == nominal.mass
+    assert np.array_equal(make_clip(20.0, 21, field=False).insole, nominal.insole)
+    assert not np.allclose(field.insole, nominal.insole)
+    # two field clips of one seed are the same clip
+    assert np.array_equal(make_clip(20.0, 21, field=True).insole_100_imu_frame, field.insole_100_imu_frame)
+
+
+def test_field_paces_span_slow_to_fast_walking_and_walkways_turn_back():
+    rng = np.random.default_rng(5)
+    walks = [s for _ in range(40) for s in gait.field_segments(60.0, rng) if s.kind == "walk"]
+    speeds = np.array([s.speed for s in walks])
+    assert speeds.min() < 0.65 and speeds.max() > 1.85 and np.all((speeds >= 0.45) & (speeds <= 2.1))
+    session = gait.walkway_segments(60.0, np.random.default_rng(2))
+    turns = [s for s in session if s.kind == "turn"]
+    assert turns and all(abs(abs(s.turn_rate * s.duration_s) - np.pi) < 1e-9 for s in turns)
+    assert all(abs(s.turn_rate) < 0.03 for s in session if s.kind == "walk")
+    # a walkway clip goes out and comes back along one line
+    clip = make_clip(segments=session[:3], seed=2, field=True)
+    x = clip.joints[:, 0, [0, 2]].astype(np.float64)
+    out = np.linalg.norm(x - x[0], axis=-1)
+    assert out.max() > 3.0 and out[-1] < 0.8 * out.max()
+
+
+def test_field_insoles_ring_at_heel_strike_and_wobble_in_the_shoe():
+    segs = [gait.Segment("stand", 2.0), gait.Segment("walk", 20.0, speed=1.3)]
+    nominal, field = make_clip(seed=8, segments=segs), make_clip(seed=8, segments=segs, field=True)
+
+    def shock(clip) -> float:  # median largest vertical world acceleration within 60 ms of a strike
+        peaks = []
+        for f in range(2):
+            up = clip.insole_100[:, f * FEATURES_PER_SIDE + 17]
+            peaks += [up[i: i + 7].max() for i in _strikes(clip.contact_100[:, f]) if i + 7 < len(up)]
+        return float(np.median(peaks))
+
+    def swing_roll_rate(clip) -> float:  # gyro about the insole's long axis, in swing
+        f = 1
+        return float(clip.insole_100_imu_frame[~clip.contact_100[:, f], f * FEATURES_PER_SIDE + 19].std())
+
+    assert shock(field) > 1.25 * shock(nominal)
+    assert swing_roll_rate(field) > 1.3 * swing_roll_rate(nominal)
+    # standing: each insole reads the same weight share with its own sensitivity
+    standing = slice(20, 150)
+    ratio = [c.insole_100[standing, 22].mean() / c.insole_100[standing, 47].mean() for c in (nominal, field)]
+    assert abs(ratio[1] - ratio[0]) > 0.02

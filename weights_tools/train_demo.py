@@ -43,7 +43,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, TextIO
+from typing import Dict, List, Optional, Sequence, TextIO, Union
 
 import numpy as np
 import torch
@@ -84,14 +84,15 @@ class TrainingData:
     joints: np.ndarray
 
 
-def training_clip(clip_seconds: float, seed: int, index: int) -> synthetic.RecordedClip:
+def training_clip(clip_seconds: float, seed: int, index: int, field: bool = True) -> synthetic.RecordedClip:
     """Training clip `index`: a person who first stands still (the insoles calibrate), with or
-    without in-shoe residual pressure, read through the replay's own frame pipeline."""
+    without in-shoe residual pressure, read through the replay's own frame pipeline; `field`
+    varies gait, paces and insoles as `make_clip(field=True)` does."""
     dataset = synthetic.dataset_seed(seed, index)
     rng = np.random.default_rng((*dataset, 1))
     stand = min(float(rng.uniform(1.5, 4.0)), 0.5 * clip_seconds)
     clip = synthetic.make_clip(clip_seconds, dataset, stand_first_s=stand,
-                               residual_pressure=bool(rng.random() < 0.5))
+                               residual_pressure=bool(rng.random() < 0.5), field=field)
     return synthetic.recorded_frames(clip)
 
 
@@ -100,10 +101,11 @@ def _training_clip(job: tuple) -> synthetic.RecordedClip:
 
 
 def make_training_data(n_clips: int, clip_seconds: float, seed: int, log: Optional[TextIO] = None,
-                       jobs: int = 1) -> TrainingData:
-    """n_clips synthetic clips from the training seeds (module docstring: seed split), `jobs` processes."""
+                       jobs: int = 1, field: Union[bool, str] = True) -> TrainingData:
+    """n_clips synthetic clips from the training seeds (module docstring: seed split), `jobs` processes;
+    field True / False for every clip, "mixed" for all but every fourth (3, 7, ...), which are nominal."""
     insole, poses, joints = [], [], []
-    work = [(clip_seconds, seed, i) for i in range(n_clips)]
+    work = [(clip_seconds, seed, i, field is True or (field == "mixed" and i % 4 != 3)) for i in range(n_clips)]
     with multiprocessing.get_context("spawn").Pool(jobs) if jobs > 1 else _Serial() as pool:
         for i, clip in enumerate(pool.imap(_training_clip, work)):
             insole.append(clip.insole)
@@ -129,7 +131,7 @@ def cached_training_data(args: argparse.Namespace, log: Optional[TextIO] = None)
     """make_training_data, or the arrays an earlier run saved with the same --data-cache, --seed,
     --clips and --clip-seconds (a continued run then gets the same data, and the same normalizer,
     without making the clips again)."""
-    key = {"seed": args.seed, "clips": args.clips, "clip_seconds": args.clip_seconds}
+    key = {"seed": args.seed, "clips": args.clips, "clip_seconds": args.clip_seconds, "generator": args.generator}
     path = Path(args.data_cache) if args.data_cache else None
     if path is not None and path.is_file():
         with np.load(path, allow_pickle=False) as z:
@@ -138,7 +140,8 @@ def cached_training_data(args: argparse.Namespace, log: Optional[TextIO] = None)
                 return TrainingData(z["insole"], z["poses"], z["joints"])
         raise WeightsError(f"{path}: cached for other data than --seed {args.seed} --clips {args.clips} "
                            f"--clip-seconds {args.clip_seconds}; pass another --data-cache")
-    data = make_training_data(args.clips, args.clip_seconds, args.seed, log, args.data_jobs)
+    data = make_training_data(args.clips, args.clip_seconds, args.seed, log, args.data_jobs,
+                              field={"field": True, "nominal": False, "mixed": "mixed"}[args.generator])
     if path is not None:
         tmp = path.with_name(path.name + ".part.npz")
         np.savez(tmp, key=json.dumps(key), insole=data.insole, poses=data.poses, joints=data.joints)
@@ -263,13 +266,38 @@ def save_model_dir(models: RefModels, stats: Dict[str, torch.Tensor], out: Path)
     return norm_id
 
 
-def data_keys(clips: int, clip_seconds: float, seed: int) -> Dict[str, str]:
+def data_keys(clips: int, clip_seconds: float, seed: int, generator: str = "mixed") -> Dict[str, str]:
     """The config's data keys, naming the synthetic clips instead of the authors' UnderPressure files."""
+    field = {"field": ", field=True", "mixed": ", field=i % 4 != 3"}.get(generator, "")
     train = (f"synthetic: {clips} clips x {clip_seconds} s, train_demo.training_clip(..., {seed}, i): "
-             f"make_clip(..., dataset_seed({seed}, i)) read by the replay's frame pipeline")
+             f"make_clip(..., dataset_seed({seed}, i){field}) read by the replay's frame pipeline")
     held_out = "synthetic, held out: plain integer seeds (s2m_embedded.demo)"
     return {"train_data": train, "prior_train_data": train, "val_data": held_out, "prior_val_data": held_out,
             "test_data": held_out, "prior_test_data": held_out}
+
+
+def from_bundle(path: Path) -> tuple:
+    """A converted bundle -> (RefModels with its weights, its normalizer stats, its training stage):
+    fine-tuning starts from the shipped model and keeps the normalizer it was trained with."""
+    from s2m_embedded import bundle
+    from s2m_embedded.errors import S2MError
+
+    try:
+        manifest, arrays = bundle.read(path)
+    except S2MError as exc:
+        raise WeightsError(str(exc)) from None
+    models = build_networks(dict(manifest["config"]))
+    for name, net in (("model_prior", models.prior), ("model", models.control), ("model_trans", models.trans)):
+        state = net.state_dict()
+        for key in state:
+            if key != "normalizer_id":
+                state[key] = torch.from_numpy(np.array(arrays[name][key], np.float32))
+        net.load_state_dict(state)
+    stats = {k: torch.tensor(manifest["normalizer"][k], dtype=torch.float32) for k in
+             ("poses_mean", "poses_std", "insoles_mean", "insoles_std", "distances_mean", "distances_std")}
+    if authors_normalizer_id(stats) != int(manifest["normalizer_id"]):
+        raise WeightsError(f"{path}: its normalizer statistics do not give its normalizer_id; re-convert the bundle")
+    return models, stats, int(manifest["config"].get("train_stage", 0)) + 1
 
 
 def continue_from(models: RefModels, init: Path, stats: Dict[str, torch.Tensor]) -> int:
@@ -300,7 +328,8 @@ def train(args: argparse.Namespace, log: TextIO) -> Dict[str, object]:
     (out / "train_log.jsonl").write_text("")
     started = time.monotonic()
     data = cached_training_data(args, log)
-    stats = normalizer_stats(data)
+    start_from = from_bundle(Path(args.init_bundle)) if args.init_bundle else None
+    stats = start_from[1] if start_from else normalizer_stats(data)
     print(f"data: {args.clips} clips x {args.clip_seconds} s in {time.monotonic() - started:.0f} s",
           file=log, flush=True)
 
@@ -308,10 +337,19 @@ def train(args: argparse.Namespace, log: TextIO) -> Dict[str, object]:
                           transformer_d_ff=args.d_ff, input_T=args.window, diffusion_T=args.diffusion_T,
                           name="s2m_demo")
     config.update(seed=args.seed, batch_size=args.batch, p_uncond=P_UNCOND, transformer_dropout=0.0,
-                  **data_keys(args.clips, args.clip_seconds, args.seed))
+                  **data_keys(args.clips, args.clip_seconds, args.seed, args.generator))
     models = build_networks(config)
     stage = 0
-    if args.init:
+    if start_from is not None:
+        earlier, _, stage = start_from
+        if earlier.dims != models.dims:
+            raise WeightsError(f"{args.init_bundle}: sizes {earlier.dims} differ from this run's {models.dims}; "
+                               "pass the bundle's --hidden-dim/--num-layers/... and --diffusion-T")
+        for mine, theirs in zip(models.networks().values(), earlier.networks().values()):
+            mine.load_state_dict(theirs.state_dict())
+        config.update(train_stage=stage, init_from=str(args.init_bundle))
+        models.config.update(train_stage=stage, init_from=str(args.init_bundle))
+    elif args.init:
         stage = continue_from(models, Path(args.init), stats)
         config.update(train_stage=stage, init_from=str(args.init))
         models.config.update(train_stage=stage, init_from=str(args.init))
@@ -403,6 +441,11 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p.add_argument("--out", required=True, help="model directory to write (the authors' layout)")
     p.add_argument("--bundle", default=str(DEFAULT_BUNDLE), help="converted bundle to write ('' for none)")
     p.add_argument("--init", help="continue from the weights of an earlier run's --out directory")
+    p.add_argument("--init-bundle", help="fine-tune a converted bundle (its weights and its normalizer), "
+                   "e.g. s2m_embedded/data/demo.s2m.npz")
+    p.add_argument("--generator", choices=("mixed", "field", "nominal"), default="mixed",
+                   help="training clips with make_clip(field=True) (gait, paces and insoles varied), nominal, "
+                        "or mixed: field but every fourth clip nominal")
     p.add_argument("--minutes", type=float, default=30.0, help="wall-clock cap on the whole run")
     p.add_argument("--steps", type=int, default=100000, help="optimiser steps (the lr schedule spans "
                    "whichever of --steps and --minutes ends first)")

@@ -62,6 +62,53 @@ _SPREAD_Y = 0.25
 _MIRROR = np.array([1.0, -1.0, 1.0])  # the left insole's axes against a right-handed frame
 _IMU_AXES = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # IMU x,y,z in foot axes
 _DATASET_TAG = 0x53324D  # keeps make_dataset's clip seeds apart from plain integer seeds
+_FIELD_TAG = 0x464C44  # the field variations' own random stream, so the nominal draws stay as they are
+# Centre of pressure along the insole at the roll knots, as far forward as the shared real walks
+# put it (mid-stance CoP +0.11 against the nominal -0.07); FieldSensors.cop_forward blends to it.
+_COP_X_FORWARD = np.array([-0.38, -0.29, 0.16, 0.27, 0.36])
+
+
+@dataclass(frozen=True)
+class FieldSensors:
+    """What differs between one pair of real insoles in a shoe and the nominal sensor model, drawn
+    per clip by `random_field_sensors` (the nominal model is the lab's: rigid mounting, one cell
+    sensitivity, no impacts).
+
+    - heel-strike impact: the shoe's sole rings down after initial contact; the IMU feels a damped
+      oscillation, mostly vertical, of a lognormal peak (median `shock_g`), and the foot's slap a
+      pitch-rate transient;
+    - insole in the shoe: the insole rolls and yaws against the foot, most in swing (`wobble_deg`
+      rms, a smooth random rotation of the IMU about the insole's long and vertical axes);
+    - pressure: one sensitivity per insole and per cell (foam, calibration), a narrower load patch
+      (`patch`), a centre of pressure that moves forward earlier in stance (`cop_forward`), an
+      insole size apart from the wearer's height;
+    - sensor noise levels of this pair."""
+
+    shock_g: float
+    shock_sigma: float
+    ring_hz: float
+    ring_tau_s: float
+    wobble_deg: Tuple[float, float]  # swing, stance (roll; yaw is half of it)
+    insole_gain: Tuple[float, float]  # L, R
+    cell_gain: np.ndarray  # [2, 16]
+    patch: float  # x the load patch's spread
+    cop_forward: float  # 0 nominal .. 1 the real walks' mid-stance CoP
+    size: float  # x insole area
+    acc_noise_g: float
+    gyro_noise_dps: float
+
+
+def random_field_sensors(rng: np.random.Generator) -> FieldSensors:
+    return FieldSensors(
+        shock_g=float(rng.uniform(1.5, 3.5)), shock_sigma=float(rng.uniform(0.5, 0.9)),
+        ring_hz=float(rng.uniform(12.0, 25.0)), ring_tau_s=float(rng.uniform(0.01, 0.025)),
+        wobble_deg=(float(rng.uniform(1.5, 4.5)), float(rng.uniform(1.0, 3.0))),
+        insole_gain=(float(rng.uniform(0.8, 1.25)), float(rng.uniform(0.8, 1.25))),
+        cell_gain=np.exp(rng.normal(0.0, 0.25, (2, 16))),
+        patch=float(rng.uniform(0.65, 1.0)), cop_forward=float(rng.uniform(0.4, 1.2)),
+        size=float(rng.uniform(0.9, 1.1)),
+        acc_noise_g=float(rng.uniform(0.003, 0.015)), gyro_noise_dps=float(rng.uniform(0.1, 0.8)),
+    )
 
 
 @dataclass
@@ -140,15 +187,20 @@ def _smooth_noise(rng: np.random.Generator, n: int, width_s: float, hz: int) -> 
 
 
 def cell_pressures(force: np.ndarray, roll: np.ndarray, side_step: np.ndarray, sway: np.ndarray,
-                   area: np.ndarray) -> np.ndarray:
-    """Unquantised cell pressures [N, 16] (N/cm²) for a foot load (N) at a stance roll (0..1)."""
-    x_c = np.interp(roll, _ROLL_KNOTS, _COP_X) * (1 - 0.5 * side_step) + sway[:, 0]
+                   area: np.ndarray, cop_x: np.ndarray = _COP_X, patch: float = 1.0,
+                   sensitivity: Optional[np.ndarray] = None) -> np.ndarray:
+    """Unquantised cell pressures [N, 16] (N/cm²) for a foot load (N) at a stance roll (0..1).
+
+    cop_x: CoP along the insole at the roll knots; patch: x the load patch's spread; sensitivity
+    [16]: what each cell reads per unit of the pressure on it (the load itself sums to the force)."""
+    x_c = np.interp(roll, _ROLL_KNOTS, cop_x) * (1 - 0.5 * side_step) + sway[:, 0]
     y_c = np.interp(roll, _ROLL_KNOTS, _COP_Y) + sway[:, 1]
-    sx = np.interp(roll, _ROLL_KNOTS, _SPREAD_X)
+    sx = np.interp(roll, _ROLL_KNOTS, _SPREAD_X) * patch
     k = _CELL_GAIN * np.exp(
-        -0.5 * ((CELL_X - x_c[:, None]) / sx[:, None]) ** 2 - 0.5 * ((CELL_Y - y_c[:, None]) / _SPREAD_Y) ** 2
+        -0.5 * ((CELL_X - x_c[:, None]) / sx[:, None]) ** 2 - 0.5 * ((CELL_Y - y_c[:, None]) / (_SPREAD_Y * patch)) ** 2
     )  # [N, 16]
-    return force[:, None] * k / (k @ area)[:, None]
+    p = force[:, None] * k / np.maximum(k @ area, 1e-300)[:, None]
+    return p if sensitivity is None else p * sensitivity
 
 
 def force_and_cop(pressure: np.ndarray, area: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
@@ -163,15 +215,54 @@ def _quantise(x: np.ndarray, step: float) -> np.ndarray:
     return np.round(x / step) * step
 
 
+def _wobble(motion: gait.GaitMotion, idx: np.ndarray, field: FieldSensors,
+            frng: np.random.Generator) -> np.ndarray:
+    """[len(idx), 2, 3, 3] the insole's rotation against the foot (foot frame): roll about the long
+    axis and yaw about the vertical, smooth random, larger in swing than in stance."""
+    out = []
+    for f in range(2):
+        swing = 1.0 - gait._hann_smooth(motion.contact[:, f].astype(np.float64), 0.1)[idx]
+        amp = np.radians(field.wobble_deg[0] * swing + field.wobble_deg[1] * (1.0 - swing))
+        roll = amp * _smooth_noise(frng, len(idx), 0.15, DEVICE_HZ)
+        yaw = 0.5 * amp * _smooth_noise(frng, len(idx), 0.15, DEVICE_HZ)
+        out.append(gait.rot_z(roll) @ gait.rot_y(yaw))
+    return np.stack(out, 1)
+
+
+def _impacts(motion: gait.GaitMotion, sel: np.ndarray, field: FieldSensors,
+             frng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
+    """Heel-strike ring-down at the device samples `sel` (grid indices): world-frame acceleration
+    [N, 2, 3] (g) and a pitch-rate transient about the insole's across axis [N, 2] (deg/s)."""
+    t = motion.t[sel]
+    acc = np.zeros((len(sel), 2, 3))
+    pitch = np.zeros((len(sel), 2))
+    for f in range(2):
+        c = motion.contact[:, f]
+        for i in np.flatnonzero(c[1:] & ~c[:-1]) + 1:
+            ts = motion.t[i]
+            near = (t >= ts) & (t < ts + 6 * field.ring_tau_s)
+            if not near.any():
+                continue
+            peak = field.shock_g * float(np.exp(frng.normal(0.0, field.shock_sigma)))
+            u = t[near] - ts
+            ring = np.exp(-u / field.ring_tau_s) * np.sin(2 * np.pi * field.ring_hz * u + 0.5 * np.pi)
+            fwd = motion.foot_rot[i, f][:, 2] * np.array([1.0, 0.0, 1.0])
+            fwd /= max(float(np.linalg.norm(fwd)), 1e-9)
+            acc[near, f] += peak * ring[:, None] * (np.array([0.0, 1.0, 0.0]) - 0.6 * fwd)
+            pitch[near, f] += 25.0 * peak * ring
+    return acc, pitch
+
+
 def _sensor_frames(motion: gait.GaitMotion, rng: np.random.Generator, n100: int, noise: bool,
-                   residual: bool = False) -> dict:
+                   residual: bool = False, field: Optional[FieldSensors] = None,
+                   frng: Optional[np.random.Generator] = None) -> dict:
     """Insole readings at the 100 Hz sample times (and one sample either side for derivatives)."""
     i0 = gait.LEAD_S * gait.GRID_HZ
     idx = i0 + _DECIM_100 * np.arange(-1, n100 + 1)  # samples -1 .. N
     h = 1.0 / DEVICE_HZ
     body = motion.body
     imu_rel = body.foot_points()["imu"]
-    area = CELL_AREA * (body.height / 1.75) ** 2
+    area = CELL_AREA * (body.height / 1.75) ** 2 * (field.size if field else 1.0)
     # --- IMU pose: the foot frame, pitched by the shoe's drop and slightly rolled, axes re-ordered.
     pos = motion.joints[idx][:, gait.ANKLES] + np.einsum("nfij,j->nfi", motion.foot_rot[idx], imu_rel)
     # Mounted mirror-symmetrically: both insoles read a small +y at rest, as in the recordings.
@@ -179,13 +270,19 @@ def _sensor_frames(motion: gait.GaitMotion, rng: np.random.Generator, n100: int,
         gait.rot_x(np.radians(rng.uniform(6.0, 14.0))) @ gait.rot_z(-sign * np.radians(rng.uniform(0.0, 5.0)))
         for sign in (1.0, -1.0)
     ]
-    rot = np.stack([motion.foot_rot[idx, f] @ mounts[f] @ _IMU_AXES for f in range(2)], 1)  # [N+2, 2, 3, 3]
+    insole = _wobble(motion, idx, field, frng) if field else np.broadcast_to(np.eye(3), (len(idx), 2, 3, 3))
+    rot = np.stack([motion.foot_rot[idx, f] @ insole[:, f] @ mounts[f] @ _IMU_AXES for f in range(2)], 1)
     acc_world = (pos[2:] - 2 * pos[1:-1] + pos[:-2]) / (h * h) / gait.GRAVITY  # [N, 2, 3] g
+    if field:
+        shock, slap = _impacts(motion, idx[1:-1], field, frng)
+        acc_world = acc_world + shock
     rel = np.einsum("nfji,nfjk->nfik", rot[:-1], rot[1:])  # R[n-1]^T R[n], samples 0 .. N
     step = np.degrees(so3_log(rel)) / h  # [N + 1, 2, 3] deg/s, mean rate over each sample interval
     # A gyro samples the rate at the instant, as the accelerometer's central difference does: the
     # mean of the intervals either side (the interval ahead alone would lead by half a sample).
     rate = 0.5 * (step[:-1] + step[1:])  # [N, 2, 3]
+    if field:
+        rate[..., 1] += slap  # IMU y is the foot's left: the pitch axis
     specific = acc_world.copy()
     specific[..., 1] += 1.0  # an accelerometer feels the floor pushing up: +1 g at rest
     acc_imu = np.einsum("nfji,nfj->nfi", rot[1:-1], specific)
@@ -202,12 +299,18 @@ def _sensor_frames(motion: gait.GaitMotion, rng: np.random.Generator, n100: int,
     out = np.zeros((n, FEATURES))
     for f in range(2):
         sway = 0.03 * idle * np.stack([_smooth_noise(rng, n, 2.0, DEVICE_HZ) for _ in range(2)], -1)
-        p = cell_pressures(foot_force[:, f], motion.roll[sel, f], motion.side[sel], sway, area)
+        if field:
+            cop_x = _COP_X + field.cop_forward * (_COP_X_FORWARD - _COP_X)
+            p = cell_pressures(foot_force[:, f], motion.roll[sel, f], motion.side[sel], sway, area, cop_x,
+                               field.patch, field.insole_gain[f] * field.cell_gain[f])
+        else:
+            p = cell_pressures(foot_force[:, f], motion.roll[sel, f], motion.side[sel], sway, area)
         acc, gyro = acc_imu[:, f], rate[:, f]
+        acc_sd, gyro_sd = (field.acc_noise_g, field.gyro_noise_dps) if field else (0.01, 0.5)
         if noise:
             p = p + np.where(p > 0.1, rng.normal(0.0, 0.12, p.shape), 0.0)
-            acc = acc + rng.normal(0.0, 0.01, acc.shape) + rng.uniform(-0.01, 0.01, 3)
-            gyro = gyro + rng.normal(0.0, 0.5, gyro.shape) + rng.uniform(-1.0, 1.0, 3)
+            acc = acc + rng.normal(0.0, acc_sd, acc.shape) + rng.uniform(-0.01, 0.01, 3)
+            gyro = gyro + rng.normal(0.0, gyro_sd, gyro.shape) + rng.uniform(-1.0, 1.0, 3)
         if residual:
             # the shoe and sock press a few cells lightly whatever the load, swing included
             p = p + np.maximum(rng.normal(-0.1, 0.12, p.shape), 0.0)
@@ -240,7 +343,8 @@ def _rng(seed: Union[int, Sequence[int]]) -> np.random.Generator:
 
 def make_clip(duration_s: float = 60.0, seed: Union[int, Sequence[int]] = 0, *,
               segments: Optional[Sequence[gait.SegmentSpec]] = None, height: Optional[float] = None,
-              noise: bool = True, residual_pressure: bool = False, stand_first_s: float = 0.0) -> SyntheticClip:
+              noise: bool = True, residual_pressure: bool = False, stand_first_s: float = 0.0,
+              field: bool = False) -> SyntheticClip:
     """A synthetic recording: same seed, same clip.
 
     segments: None for a random sequence lasting duration_s, or a list of `gait.Segment` /
@@ -253,8 +357,14 @@ def make_clip(duration_s: float = 60.0, seed: Union[int, Sequence[int]] = 0, *,
     residual_pressure: add the in-shoe residual pressure real insoles read with the foot off the
     ground (a cell or two at 0.25 N/cm², a few newtons in all; the shared walks read 0-10 N in
     swing), so that 'no load' is not exactly zero.
+    field: vary what real insoles and walkers show and the nominal model leaves out, each drawn from
+    the clip's own random stream (the nominal draws stay the same): the person's gait style
+    (`gait.random_style`), random walks and turns at 0.5-2 m/s or a walkway session
+    (`gait.field_segments`), and the insoles' impacts, wobble in the shoe, sensitivities and noise
+    (`FieldSensors`). Training uses it; the demo and the tests' clips are nominal.
     """
     rng = _rng(seed)
+    frng = _rng([*np.atleast_1d(np.asarray(seed, dtype=np.uint64)).tolist(), _FIELD_TAG]) if field else None
     body = gait.make_body(rng, height)
     if segments is None:
         if not duration_s > 0:
@@ -262,15 +372,22 @@ def make_clip(duration_s: float = 60.0, seed: Union[int, Sequence[int]] = 0, *,
         if not 0 <= stand_first_s < duration_s:
             raise BridgeError(f"stand_first_s {stand_first_s} must be >= 0 and shorter than the clip ({duration_s} s)")
         plan = gait.random_segments(duration_s - stand_first_s, rng)
+        if frng is not None:
+            plan = gait.field_segments(duration_s - stand_first_s, frng)
         if stand_first_s > 0:
             plan = [gait.Segment("stand", float(stand_first_s)), *plan]
     else:
         plan = gait.resolve_segments(segments, rng)
+        if frng is not None:  # the speeds drawn for (kind, duration) pairs come from the field's ranges
+            plan = [gait.field_pace(seg, frng) if not isinstance(spec, gait.Segment) else seg
+                    for seg, spec in zip(plan, segments)]
         duration_s = float(sum(s.duration_s for s in plan))
-    motion = gait.make_motion(plan, duration_s, body, rng)
+    style = gait.random_style(frng) if frng is not None else None
+    sensors_field = random_field_sensors(frng) if frng is not None else None
+    motion = gait.make_motion(plan, duration_s, body, rng, style)
     n100 = int(round(duration_s * DEVICE_HZ))
     n30 = int(round(duration_s * MODEL_HZ))
-    sensors = _sensor_frames(motion, rng, n100, noise, residual_pressure)
+    sensors = _sensor_frames(motion, rng, n100, noise, residual_pressure, sensors_field, frng)
 
     i0 = gait.LEAD_S * gait.GRID_HZ
     i100 = i0 + _DECIM_100 * np.arange(n100)

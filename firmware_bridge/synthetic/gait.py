@@ -234,6 +234,66 @@ def random_segments(duration_s: float, rng: np.random.Generator) -> list:
     return out
 
 
+@dataclass(frozen=True)
+class Style:
+    """How one person walks, beside the schedule: factors on the generator's nominal gait.
+
+    The nominal gait (1.0 everywhere) is one typical adult; `random_style` draws the spread seen
+    between people and between sessions (cadence at a given speed, foot lift, step width, how long
+    a foot stays loaded)."""
+
+    cadence: float = 1.0  # x strides per second at a given speed
+    lift: float = 1.0  # x swing clearance
+    width: float = 1.0  # x step width
+    duty: float = 0.0  # + stance fraction of a stride
+    heel: float = 1.0  # x heel-strike pitch and heel-rocker time
+    early: float = 0.0  # extra ankle rise early in swing (the foot pulled up after toe-off), x clearance
+
+
+def random_style(rng: np.random.Generator) -> Style:
+    return Style(cadence=float(rng.uniform(0.8, 1.12)), lift=float(rng.uniform(0.7, 1.5)),
+                 width=float(rng.uniform(0.7, 1.3)), duty=float(rng.uniform(-0.01, 0.03)),
+                 heel=float(rng.uniform(0.7, 1.3)), early=float(rng.uniform(0.0, 1.5)))
+
+
+def walkway_segments(duration_s: float, rng: np.random.Generator) -> list:
+    """A walkway session: straight walks at one chosen pace, 180-degree turns at the ends, and now
+    and then a long stand (as in gait labs and corridor recordings)."""
+    pace = float(rng.uniform(0.5, 2.0))
+    out: list = []
+    total, sign = 0.0, float(rng.choice([-1.0, 1.0]))
+    while total < duration_s:
+        length = float(rng.uniform(4.0, 14.0))
+        speed = float(np.clip(pace * rng.uniform(0.92, 1.08), 0.45, 2.1))
+        out.append(Segment("walk", length, speed=speed, turn_rate=float(rng.uniform(-0.02, 0.02))))
+        turn_s = float(rng.uniform(1.6, 3.2))
+        out.append(Segment("turn", turn_s, speed=float(rng.uniform(0.3, 0.6)), turn_rate=sign * np.pi / turn_s))
+        if rng.random() < 0.5:
+            sign = -sign
+        total += length + turn_s
+        if rng.random() < 0.2:
+            stand = float(rng.uniform(2.0, 10.0))
+            out.append(Segment("stand", stand))
+            total += stand
+    return out
+
+
+def field_segments(duration_s: float, rng: np.random.Generator) -> list:
+    """random_segments with walks and turns at 0.5-2 m/s (and a walkway session in a third of the clips)."""
+    if rng.random() < 1 / 3:
+        return walkway_segments(duration_s, rng)
+    return [field_pace(seg, rng) for seg in random_segments(duration_s, rng)]
+
+
+def field_pace(seg: Segment, rng: np.random.Generator) -> Segment:
+    """A walk at 0.5-2 m/s or a turn at 0.4-1.5 m/s in place of the nominal ranges; others as they are."""
+    if seg.kind == "walk":
+        return Segment("walk", seg.duration_s, speed=float(rng.uniform(0.5, 2.0)), turn_rate=seg.turn_rate)
+    if seg.kind == "turn":
+        return Segment("turn", seg.duration_s, speed=float(rng.uniform(0.4, 1.5)), turn_rate=seg.turn_rate)
+    return seg
+
+
 def resolve_segments(segments: Sequence[SegmentSpec], rng: np.random.Generator) -> list:
     """User segments (Segment or (kind, duration_s)) -> Segments, random speeds for the tuples."""
     out = []
@@ -328,7 +388,8 @@ class GaitParams:
     load_ramp: np.ndarray  # s, how long a foot takes to take / give its weight share
 
 
-def gait_params(c: Controls, body: Body) -> GaitParams:
+def gait_params(c: Controls, body: Body, style: Optional[Style] = None) -> GaitParams:
+    st = style or Style()
     v = np.clip(c.speed, 0.0, 3.2)
     j, sd = c.jog, c.side
     walk_v = np.clip(v, 0.0, 1.8)
@@ -339,24 +400,24 @@ def gait_params(c: Controls, body: Body) -> GaitParams:
 
     # Cadence grows with speed; taller people take slower strides.
     stride_hz = mix(np.maximum(0.8, 0.55 + 0.31 * walk_v), 0.95 + 0.17 * v, np.full_like(v, 1.1))
-    stride_hz = stride_hz / np.sqrt(size)
+    stride_hz = stride_hz / np.sqrt(size) * st.cadence
     walk_duty = 0.62 - 0.03 * np.clip(walk_v - 0.8, 0.0, 0.8) / 0.8
-    duty = mix(walk_duty, np.full_like(v, 0.37), np.full_like(v, 0.6))
+    duty = mix(walk_duty + st.duty, np.full_like(v, 0.37), np.full_like(v, 0.6))
     stride = 1.0 / stride_hz
     # Side steps open the stance by half a step on each side, so the trailing foot closes up to
     # the leading one instead of crossing it.
     width = body.height * mix(np.full_like(v, 0.045), np.full_like(v, 0.03), np.full_like(v, 0.06))
-    width = width + np.abs(c.v_side) * stride / 4
+    width = width * st.width + np.abs(c.v_side) * stride / 4
     return GaitParams(
         period=stride / 2,
         duty=duty,
         width=width,
         toe_out=np.radians(mix(np.full_like(v, 7.0), np.full_like(v, 4.0), np.full_like(v, 3.0))),
-        theta_strike=np.radians(mix(12.0 + 5.0 * walk_v, np.full_like(v, 8.0), np.full_like(v, 2.0))),
+        theta_strike=np.radians(mix(12.0 + 5.0 * walk_v, np.full_like(v, 8.0), np.full_like(v, 2.0))) * st.heel,
         theta_off=-np.radians(mix(30.0 + 10.0 * walk_v, np.full_like(v, 45.0), np.full_like(v, 10.0))),
-        heel_roll=stride * mix(np.full_like(v, 0.09), np.full_like(v, 0.04), np.full_like(v, 0.03)),
+        heel_roll=stride * mix(np.full_like(v, 0.09), np.full_like(v, 0.04), np.full_like(v, 0.03)) * st.heel,
         heel_rise=stride * mix(np.full_like(v, 0.26), np.full_like(v, 0.2), np.full_like(v, 0.15)),
-        clearance=size * mix(0.02 + 0.015 * walk_v, np.full_like(v, 0.08), np.full_like(v, 0.03)),
+        clearance=size * mix(0.02 + 0.015 * walk_v, np.full_like(v, 0.08), np.full_like(v, 0.03)) * st.lift,
         load_ramp=stride * mix(np.full_like(v, 0.11), np.full_like(v, 0.02), np.full_like(v, 0.1)),
     )
 
@@ -493,8 +554,10 @@ def _pivot_ankle(flat_ankle: np.ndarray, yaw: np.ndarray, theta: np.ndarray, piv
     return pivot_world - _apply(foot_rotation(yaw, theta, sign), pivot)
 
 
-def foot_track(steps: Steps, t: np.ndarray, body: Body, sign: float) -> FootTrack:
-    """Evaluate stance rolls and swing arcs of one foot (sign +1 left, -1 right) at the grid times."""
+def foot_track(steps: Steps, t: np.ndarray, body: Body, sign: float, early: float = 0.0) -> FootTrack:
+    """Evaluate stance rolls and swing arcs of one foot (sign +1 left, -1 right) at the grid times.
+
+    early: an extra rise of the ankle peaking a third into the swing, x the step's clearance."""
     pts = body.foot_points()
     heel, ball = pts["heel"], pts["ball"]
     centre_z = 0.5 * (heel[2] + ball[2])
@@ -554,6 +617,8 @@ def foot_track(steps: Steps, t: np.ndarray, body: Body, sign: float) -> FootTrac
     bump = 16 * s * s * (1 - s) ** 2
     ankle_sw = _hermite(p0[jn], v0[jn] * sw_len[:, None], p1[jn], v1[jn] * sw_len[:, None], s[:, None])
     ankle_sw[:, 1] += steps.clearance[k + 1] * bump
+    if early:
+        ankle_sw[:, 1] += steps.clearance[k + 1] * early * s * s * (1 - s) ** 4 / ((1 / 3) ** 2 * (2 / 3) ** 4)
     # Landing with a reduced pitch rate: the foot slaps down after contact, not before.
     theta_sw = _hermite(th0[jn], rate0[jn] * sw_len, th1[jn], 0.3 * rate1[jn] * sw_len, s)
     yaw0, yaw1 = steps.yaw[k], steps.yaw[k + 1]
@@ -736,13 +801,15 @@ def _legs(joints: np.ndarray, body: Body, feet: Sequence[FootTrack], yaw_pelvis:
 
 
 def make_motion(
-    segments: Sequence[Segment], duration_s: float, body: Body, rng: np.random.Generator
+    segments: Sequence[Segment], duration_s: float, body: Body, rng: np.random.Generator,
+    style: Optional[Style] = None,
 ) -> GaitMotion:
     """Full-body motion for a segment schedule (internal grid, clip time 0 at index LEAD_S*GRID_HZ)."""
     c = make_controls(segments, duration_s, heading0=float(rng.uniform(-np.pi, np.pi)))
-    g = gait_params(c, body)
+    g = gait_params(c, body, style)
     steps = plan_steps(c, g, rng)
-    feet = [foot_track(s, c.t, body, sign) for s, sign in zip(steps, (1.0, -1.0))]
+    early = style.early if style else 0.0
+    feet = [foot_track(s, c.t, body, sign, early) for s, sign in zip(steps, (1.0, -1.0))]
     n = len(c.t)
     u, period, stride, in_gait = _step_phase(steps, c.t)
     v = np.clip(c.speed, 0.0, 3.2)
