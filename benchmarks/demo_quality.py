@@ -1,7 +1,8 @@
 """Quality of the bundled demo model on held-out synthetic clips.
 
     python benchmarks/demo_quality.py [--model BUNDLE] [--clips 8] [--seconds 30] [--steps 20 200]
-                                      [--walks 3] [--walk-seconds 60] [--json results.json]
+                                      [--walks 3] [--walk-seconds 60] [--clips-kind nominal|field]
+                                      [--inputs true|replay] [--json results.json]
 
 Measures, with plain integer seeds the training never used (s2m_embedded.demo):
 1. the paper's metrics on `--clips` random-schedule clips (walk, turn, jog, side steps, stops,
@@ -19,10 +20,11 @@ import argparse
 import json
 import sys
 import time
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, NamedTuple, Optional, Sequence
 
 import numpy as np
 
+from firmware_bridge.synthetic import SyntheticClip, as_recorded
 from s2m_embedded.demo import default_model_path, evaluate, held_out_clip
 from s2m_embedded.metrics import METRIC_NAMES
 from s2m_embedded.model import Model, load_model
@@ -33,11 +35,32 @@ ROOT_SHARE_TARGET = 0.10
 STEPS_GAP_CM = 1.0
 
 
-def clip_metrics(model: Model, seeds: Sequence[int], seconds: float, steps: int) -> Dict[str, object]:
+class HeldOut(NamedTuple):
+    """Held-out clips as --clips-kind and --inputs ask: nominal or with the field variations; the
+    insoles' true frame, or read as a replay reads the recording (standing 2 s first while the
+    insoles calibrate, the ground truth in the insoles' calibrated heading)."""
+
+    kind: str = "nominal"
+    inputs: str = "true"
+
+    def clip(self, seconds: float, seed: int, window: int, segments: Optional[list] = None) -> SyntheticClip:
+        field = self.kind == "field"
+        if self.inputs == "true":
+            return held_out_clip(seconds, seed, segments, window=window, field=field)
+        if segments is not None:
+            segments = [("stand", 2.0), *[(k, d - 2.0 if i == 0 else d) for i, (k, d) in enumerate(segments)]]
+        return as_recorded(held_out_clip(seconds, seed, segments, window=window, field=field, stand_first_s=2.0))
+
+
+NOMINAL = HeldOut()
+
+
+def clip_metrics(model: Model, seeds: Sequence[int], seconds: float, steps: int,
+                 held: HeldOut = NOMINAL) -> Dict[str, object]:
     """Mean of each metric over the clips, and the per-clip rows."""
     rows = []
     for seed in seeds:
-        clip = held_out_clip(seconds, seed, window=model.window)
+        clip = held.clip(seconds, seed, model.window)
         r = evaluate(model, clip, steps=steps, seed=seed)
         rows.append({"seed": seed, **r.metrics, "baseline_MPJPE": r.baseline["MPJPE"],
                      "baseline_MPJPE_legs": r.baseline["MPJPE_legs"], "seconds": r.seconds_reconstructing})
@@ -47,10 +70,11 @@ def clip_metrics(model: Model, seeds: Sequence[int], seconds: float, steps: int)
     return {"mean": mean, "clips": rows}
 
 
-def walk_drift(model: Model, seeds: Sequence[int], seconds: float, steps: int) -> Dict[str, object]:
+def walk_drift(model: Model, seeds: Sequence[int], seconds: float, steps: int,
+               held: HeldOut = NOMINAL) -> Dict[str, object]:
     rows = []
     for seed in seeds:
-        clip = held_out_clip(seconds, seed, [("walk", seconds)], window=model.window)
+        clip = held.clip(seconds, seed, model.window, [("walk", seconds)])
         r = evaluate(model, clip, steps=steps, seed=seed)
         share = r.root_error_m / r.travelled_m
         rows.append({"seed": seed, "travelled_m": r.travelled_m, "error_m": r.root_error_m, "share": share,
@@ -103,16 +127,22 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--walk-seconds", type=float, default=60.0)
     p.add_argument("--walk-seed", type=int, default=2000)
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--clips-kind", choices=("nominal", "field"), default="nominal",
+                   help="held-out clips as the demo makes them or with make_clip(field=True)'s variations")
+    p.add_argument("--inputs", choices=("true", "replay"), default="true",
+                   help="the insoles' true world frame (as s2m demo) or read as a replay reads the recording")
     p.add_argument("--json", help="also write the results here")
     args = p.parse_args(argv)
+    held = HeldOut(args.clips_kind, args.inputs)
     model = load_model(args.model, threads=args.threads)
     started = time.perf_counter()
     seeds = list(range(args.first_seed, args.first_seed + args.clips))
-    results: Dict[str, object] = {"model": args.model, "clips": {}, "seconds": args.seconds}
+    results: Dict[str, object] = {"model": args.model, "clips": {}, "seconds": args.seconds,
+                                  "clips_kind": args.clips_kind, "inputs": args.inputs}
     for s in args.steps:
-        results["clips"][str(s)] = clip_metrics(model, seeds, args.seconds, s)  # type: ignore[index]
+        results["clips"][str(s)] = clip_metrics(model, seeds, args.seconds, s, held)  # type: ignore[index]
     walk_seeds = list(range(args.walk_seed, args.walk_seed + args.walks))
-    results["walk"] = walk_drift(model, walk_seeds, args.walk_seconds, args.steps[0])
+    results["walk"] = walk_drift(model, walk_seeds, args.walk_seconds, args.steps[0], held)
     lines = summarize(results, args.steps)
     results["summary"] = lines
     results["wall_s"] = time.perf_counter() - started

@@ -73,13 +73,15 @@ def demo_segments(seconds: float) -> List[Tuple[str, float]]:
 
 
 def held_out_clip(seconds: float, seed: int, segments: Optional[Sequence[Tuple[str, float]]] = None,
-                  window: int = 100) -> synthetic.SyntheticClip:
-    """A synthetic recording the model never trained on: `segments`, or a random schedule when None."""
+                  window: int = 100, field: bool = False, stand_first_s: float = 0.0) -> synthetic.SyntheticClip:
+    """A synthetic recording the model never trained on: `segments`, or a random schedule when None
+    (`field` and `stand_first_s` as in `synthetic.make_clip`)."""
     seed = check_seed(seed)
     if not seconds * synthetic.MODEL_HZ >= window:
         raise S2MError(f"--seconds {seconds}: the model needs at least {window} frames "
                        f"({window / synthetic.MODEL_HZ:.1f} s at {synthetic.MODEL_HZ} Hz)")
-    return synthetic.make_clip(seconds, seed, segments=segments)
+    return synthetic.make_clip(seconds, seed, segments=segments, field=field,
+                               stand_first_s=stand_first_s if segments is None else 0.0)
 
 
 def mean_pose_baseline(model: Model, truth: np.ndarray) -> np.ndarray:
