@@ -1,16 +1,17 @@
 """Synthetic insoles against real ones, feature by feature: how far the training data is from what
 a real OpenGo recording gives the model.
 
-    python benchmarks/domain_gap.py [--recordings DIR] [--clips 6] [--seconds 40] [--json out.json]
+    python benchmarks/domain_gap.py [--recordings DIR] [--clips 6] [--seconds 40]
+                                    [--generator nominal|field|both] [--json out.json]
 
 Both sides go through the same code: device samples (a real export's `Recording.samples()`, a
 synthetic clip's `samples()`) -> the replay's frame pipeline (`stream_frames`: orientation filter,
 calibration, 30 Hz) for the model's 50 features, and the same samples -> `samples_to_world`
 (device rate) -> the gait event detector for stances. Only walking counts: times within 0.7 s of a
-full stance (heel strike to toe-off) of either foot. The synthetic set is 2 s of standing then a
-walk at the generator's random walking speed and turn (plain integer seeds from --first-seed, which
-training never uses), made by the generator of the checkout this runs in; run it in another
-checkout for another generator's figures.
+full stance (heel strike to toe-off) of either foot. The synthetic sets are 2 s of standing then a
+walk at a random walking speed and turn (plain integer seeds from --first-seed, which training never
+uses): nominal clips as the demo makes them, field clips (`make_clip(field=True)`: gait, paces and
+insoles varied) as training makes them, or both side by side (--generator).
 
 Tables:
 1. The 25 features of a foot (both feet pooled; acceleration is world frame, so its X and Z
@@ -185,7 +186,8 @@ def report(real: List[Source], sets: Dict[str, List[Source]]) -> dict:
         print(f"| {key} | {_f(st_r[key])} | " + " | ".join(_f(st_s[n][key]) for n in names) + " |")
     im_r = imu_figures(real)
     im_s = {name: imu_figures(sets[name]) for name in names}
-    print("\n| device rate, world frame (X / Y up / Z) | real | " + " | ".join(names) + " |\n|---|---|"
+    print("\n| device rate: acceleration world frame (X / Y up / Z), angular rate insole frame (along / across / "
+          "up), shock median / p90 | real | " + " | ".join(names) + " |\n|---|---|"
           + "---|" * len(names))
     for key in ("acc_std_stance", "acc_std_swing", "gyro_std_stance", "gyro_std_swing", "shock_g"):
         digits = 2 if key.startswith("acc") or key == "shock_g" else 0

@@ -234,3 +234,23 @@ def test_train_demo_fine_tunes_a_bundle_keeping_its_weights_and_normalizer(tmp_p
     bad[bad.index("--hidden-dim") + 1] = "32"
     proc = subprocess.run(bad, cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "differ from this run's" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_training_data_mixes_field_and_nominal_clips():
+    require_torch()
+    from weights_tools.train_demo import make_training_data, training_clip
+
+    data = make_training_data(4, 4.0, 9)  # "mixed": clip i is a field clip unless i % 4 == 3
+    for i in range(4):
+        field = training_clip(4.0, 9, i, field=True)
+        nominal = training_clip(4.0, 9, i, field=False)
+        expected = nominal if i == 3 else field
+        assert np.array_equal(data.insole[i], expected.insole), i
+        assert not np.array_equal(field.insole, nominal.insole)
+
+
+def test_train_demo_refuses_two_starting_points():
+    require_torch()
+    cmd = [sys.executable, "-m", "weights_tools.train_demo", "--out", "x", "--init", "a", "--init-bundle", "b"]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "not allowed with" in proc.stderr

@@ -401,14 +401,31 @@ def _strikes(contact: np.ndarray) -> np.ndarray:
     return np.flatnonzero(contact[1:] & ~contact[:-1]) + 1
 
 
-def test_field_clips_keep_the_nominal_person_and_vary_gait_and_insoles():
-    nominal, field = make_clip(20.0, 21), make_clip(20.0, 21, field=True)
-    # the field variations draw from their own stream: same person, same schedule kinds
+# A nominal clip's readings and joints as the generator made them before the field variations
+# existed: drawing those from their own stream must leave every nominal clip as it was.
+_NOMINAL_21_READINGS = [
+    [3.25, -0.1509, -0.0068, 0.9863, -0.91, 704.0], [4.0, -0.1572, -0.0, 0.9663, -0.7, 774.0],
+    [4.25, -0.1592, -0.0, 1.001, 0.07, 759.0], [4.0, -0.1533, -0.0122, 0.9937, -1.82, 685.0],
+    [3.75, -0.1597, -0.022, 0.9971, -0.28, 579.0], [4.0, -0.1665, 0.0078, 0.9946, -1.19, 544.0],
+    [4.5, -0.1646, -0.0034, 0.9922, -0.91, 617.0]]
+_NOMINAL_21_TOE = [[-0.1543, 0.01987, -0.06934], [-2.07101, 0.01987, -2.55673], [-3.93059, 0.01979, -5.0952]]
+
+
+def test_nominal_clips_are_unchanged_and_field_clips_vary_gait_and_insoles():
+    nominal = make_clip(6.0, 21)
+    np.testing.assert_allclose(nominal.insole_100_imu_frame[::97, [0, 16, 17, 18, 19, 22]], _NOMINAL_21_READINGS,
+                               atol=2e-4)
+    np.testing.assert_allclose(nominal.joints[::61, 4], _NOMINAL_21_TOE, atol=2e-5)
+    field = make_clip(6.0, 21, field=True)
+    # the same person (drawn from the nominal stream), other readings and another walk
     assert field.height == nominal.height and field.mass == nominal.mass
-    assert np.array_equal(make_clip(20.0, 21, field=False).insole, nominal.insole)
-    assert not np.allclose(field.insole, nominal.insole)
-    # two field clips of one seed are the same clip
-    assert np.array_equal(make_clip(20.0, 21, field=True).insole_100_imu_frame, field.insole_100_imu_frame)
+    assert np.abs(field.insole - nominal.insole).max() > 1.0
+    assert np.abs(field.joints - nominal.joints).max() > 0.1
+    # the field stream is a child of the seed that no plain seed reaches
+    from firmware_bridge.synthetic.clips import _FIELD_TAG
+    assert not np.allclose(make_clip(6.0, (21, _FIELD_TAG)).insole, field.insole)
+    with pytest.raises(BridgeError, match="seed"):
+        make_clip(6.0, -3, field=True)
 
 
 def test_field_paces_span_slow_to_fast_walking_and_walkways_turn_back():
@@ -431,18 +448,22 @@ def test_field_insoles_ring_at_heel_strike_and_wobble_in_the_shoe():
     segs = [gait.Segment("stand", 2.0), gait.Segment("walk", 20.0, speed=1.3)]
     nominal, field = make_clip(seed=8, segments=segs), make_clip(seed=8, segments=segs, field=True)
 
-    def shock(clip) -> float:  # median largest vertical world acceleration within 60 ms of a strike
+    def shock(clip) -> float:  # 90th percentile of the largest vertical acceleration within 60 ms of a strike
         peaks = []
         for f in range(2):
             up = clip.insole_100[:, f * FEATURES_PER_SIDE + 17]
             peaks += [up[i: i + 7].max() for i in _strikes(clip.contact_100[:, f]) if i + 7 < len(up)]
-        return float(np.median(peaks))
+        return float(np.percentile(peaks, 90))
 
     def swing_roll_rate(clip) -> float:  # gyro about the insole's long axis, in swing
         f = 1
         return float(clip.insole_100_imu_frame[~clip.contact_100[:, f], f * FEATURES_PER_SIDE + 19].std())
 
-    assert shock(field) > 1.25 * shock(nominal)
+    assert shock(field) > 2.0 * shock(nominal)
+    # the sole rings and comes back to rest: no net push on the foot that the motion does not make
+    walking = slice(300, None)
+    for o in (17, FEATURES_PER_SIDE + 17):
+        assert abs(field.insole_100[walking, o].mean() - nominal.insole_100[walking, o].mean()) < 0.01
     assert swing_roll_rate(field) > 1.3 * swing_roll_rate(nominal)
     # standing: each insole reads the same weight share with its own sensitivity
     standing = slice(20, 150)

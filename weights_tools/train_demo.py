@@ -27,6 +27,12 @@ calibration, 30 Hz resampling); the ground truth is turned into that pipeline's 
 Seed split: training clip i is `make_clip(clip_seconds, synthetic.dataset_seed(seed, i))`, a
 3-word seed that no plain integer seed below 2**32 equals; the demo and every held-out
 measurement use plain integer seeds (s2m_embedded.demo), so they never see a training clip.
+With `--generator mixed` (the default) clip i has `field=True` (gait, paces and insoles varied,
+synthetic.make_clip) unless i % 4 == 3; `field` and `nominal` make every clip one way.
+
+Fine-tuning: `--init-bundle BUNDLE` starts from a converted bundle's weights and keeps its
+normalizer (the weights were trained in its units), so the data's own statistics are not used;
+`--init DIR` continues an earlier run of the same data.
 
 Output: the authors' model directory (copy_config.json, model_prior.pth, model.pth,
 model_trans.pth, normalizer_default.pth), `train_log.jsonl` (the loss lines also printed on
@@ -101,7 +107,7 @@ def _training_clip(job: tuple) -> synthetic.RecordedClip:
 
 
 def make_training_data(n_clips: int, clip_seconds: float, seed: int, log: Optional[TextIO] = None,
-                       jobs: int = 1, field: Union[bool, str] = True) -> TrainingData:
+                       jobs: int = 1, field: Union[bool, str] = "mixed") -> TrainingData:
     """n_clips synthetic clips from the training seeds (module docstring: seed split), `jobs` processes;
     field True / False for every clip, "mixed" for all but every fourth (3, 7, ...), which are nominal."""
     insole, poses, joints = [], [], []
@@ -129,8 +135,8 @@ class _Serial:
 
 def cached_training_data(args: argparse.Namespace, log: Optional[TextIO] = None) -> TrainingData:
     """make_training_data, or the arrays an earlier run saved with the same --data-cache, --seed,
-    --clips and --clip-seconds (a continued run then gets the same data, and the same normalizer,
-    without making the clips again)."""
+    --clips, --clip-seconds and --generator (a continued run then gets the same data, and the same
+    normalizer, without making the clips again)."""
     key = {"seed": args.seed, "clips": args.clips, "clip_seconds": args.clip_seconds, "generator": args.generator}
     path = Path(args.data_cache) if args.data_cache else None
     if path is not None and path.is_file():
@@ -139,7 +145,8 @@ def cached_training_data(args: argparse.Namespace, log: Optional[TextIO] = None)
                 print(f"data: {path} (cached)", file=log or sys.stdout, flush=True)
                 return TrainingData(z["insole"], z["poses"], z["joints"])
         raise WeightsError(f"{path}: cached for other data than --seed {args.seed} --clips {args.clips} "
-                           f"--clip-seconds {args.clip_seconds}; pass another --data-cache")
+                           f"--clip-seconds {args.clip_seconds} --generator {args.generator}; "
+                           "pass another --data-cache")
     data = make_training_data(args.clips, args.clip_seconds, args.seed, log, args.data_jobs,
                               field={"field": True, "nominal": False, "mixed": "mixed"}[args.generator])
     if path is not None:
@@ -440,9 +447,10 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m weights_tools.train_demo", description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True, help="model directory to write (the authors' layout)")
     p.add_argument("--bundle", default=str(DEFAULT_BUNDLE), help="converted bundle to write ('' for none)")
-    p.add_argument("--init", help="continue from the weights of an earlier run's --out directory")
-    p.add_argument("--init-bundle", help="fine-tune a converted bundle (its weights and its normalizer), "
-                   "e.g. s2m_embedded/data/demo.s2m.npz")
+    start = p.add_mutually_exclusive_group()
+    start.add_argument("--init", help="continue from the weights of an earlier run's --out directory")
+    start.add_argument("--init-bundle", help="fine-tune a converted bundle (its weights and its normalizer), "
+                       "e.g. s2m_embedded/data/demo.s2m.npz")
     p.add_argument("--generator", choices=("mixed", "field", "nominal"), default="mixed",
                    help="training clips with make_clip(field=True) (gait, paces and insoles varied), nominal, "
                         "or mixed: field but every fourth clip nominal")

@@ -62,7 +62,7 @@ _SPREAD_Y = 0.25
 _MIRROR = np.array([1.0, -1.0, 1.0])  # the left insole's axes against a right-handed frame
 _IMU_AXES = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # IMU x,y,z in foot axes
 _DATASET_TAG = 0x53324D  # keeps make_dataset's clip seeds apart from plain integer seeds
-_FIELD_TAG = 0x464C44  # the field variations' own random stream, so the nominal draws stay as they are
+_FIELD_TAG = 0x464C44  # spawn key of the field variations' stream, so the nominal draws stay as they are
 # Centre of pressure along the insole at the roll knots, as far forward as the shared real walks
 # put it (mid-stance CoP +0.11 against the nominal -0.07); FieldSensors.cop_forward blends to it.
 _COP_X_FORWARD = np.array([-0.38, -0.29, 0.16, 0.27, 0.36])
@@ -100,7 +100,7 @@ class FieldSensors:
 
 def random_field_sensors(rng: np.random.Generator) -> FieldSensors:
     return FieldSensors(
-        shock_g=float(rng.uniform(1.5, 3.5)), shock_sigma=float(rng.uniform(0.5, 0.9)),
+        shock_g=float(rng.uniform(2.5, 5.0)), shock_sigma=float(rng.uniform(0.5, 0.9)),
         ring_hz=float(rng.uniform(12.0, 25.0)), ring_tau_s=float(rng.uniform(0.01, 0.025)),
         wobble_deg=(float(rng.uniform(1.5, 4.5)), float(rng.uniform(1.0, 3.0))),
         insole_gain=(float(rng.uniform(0.8, 1.25)), float(rng.uniform(0.8, 1.25))),
@@ -245,7 +245,13 @@ def _impacts(motion: gait.GaitMotion, sel: np.ndarray, field: FieldSensors,
                 continue
             peak = field.shock_g * float(np.exp(frng.normal(0.0, field.shock_sigma)))
             u = t[near] - ts
-            ring = np.exp(-u / field.ring_tau_s) * np.sin(2 * np.pi * field.ring_hz * u + 0.5 * np.pi)
+            # The time derivative of a damped sine (scaled to 1 at contact), less its mean over the
+            # samples it covers: summed as the samples are (by an INS, by an orientation filter) it
+            # adds nothing, so the sole's vibration leaves the foot's velocity and orientation as the
+            # motion has them.
+            omega, tau = 2 * np.pi * field.ring_hz, field.ring_tau_s
+            ring = np.exp(-u / tau) * (np.cos(omega * u) - np.sin(omega * u) / (omega * tau))
+            ring -= ring.mean()
             fwd = motion.foot_rot[i, f][:, 2] * np.array([1.0, 0.0, 1.0])
             fwd /= max(float(np.linalg.norm(fwd)), 1e-9)
             acc[near, f] += peak * ring[:, None] * (np.array([0.0, 1.0, 0.0]) - 0.6 * fwd)
@@ -341,6 +347,14 @@ def _rng(seed: Union[int, Sequence[int]]) -> np.random.Generator:
         raise BridgeError(f"seed {seed!r} is not a non-negative integer (or a sequence of them)") from None
 
 
+def _field_rng(seed: Union[int, Sequence[int]]) -> np.random.Generator:
+    """The field variations' stream: a child of the clip's seed that no plain seed gives."""
+    try:
+        return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(_FIELD_TAG,)))
+    except (TypeError, ValueError, OverflowError):
+        raise BridgeError(f"seed {seed!r} is not a non-negative integer (or a sequence of them)") from None
+
+
 def make_clip(duration_s: float = 60.0, seed: Union[int, Sequence[int]] = 0, *,
               segments: Optional[Sequence[gait.SegmentSpec]] = None, height: Optional[float] = None,
               noise: bool = True, residual_pressure: bool = False, stand_first_s: float = 0.0,
@@ -358,13 +372,14 @@ def make_clip(duration_s: float = 60.0, seed: Union[int, Sequence[int]] = 0, *,
     ground (a cell or two at 0.25 N/cm², a few newtons in all; the shared walks read 0-10 N in
     swing), so that 'no load' is not exactly zero.
     field: vary what real insoles and walkers show and the nominal model leaves out, each drawn from
-    the clip's own random stream (the nominal draws stay the same): the person's gait style
-    (`gait.random_style`), random walks and turns at 0.5-2 m/s or a walkway session
-    (`gait.field_segments`), and the insoles' impacts, wobble in the shoe, sensitivities and noise
-    (`FieldSensors`). Training uses it; the demo and the tests' clips are nominal.
+    a child stream of the seed (the nominal draws stay the same): the person's gait style
+    (`gait.random_style`), walks at 0.5-2 m/s and turns at 0.4-1.5 m/s or a walkway session
+    (`gait.field_segments`; (kind, duration) pairs get the same paces), and the insoles' impacts,
+    wobble in the shoe, sensitivities and noise (`FieldSensors`). Training uses it; the demo and the
+    tests' clips are nominal.
     """
     rng = _rng(seed)
-    frng = _rng([*np.atleast_1d(np.asarray(seed, dtype=np.uint64)).tolist(), _FIELD_TAG]) if field else None
+    frng = _field_rng(seed) if field else None
     body = gait.make_body(rng, height)
     if segments is None:
         if not duration_s > 0:

@@ -279,7 +279,8 @@ def walkway_segments(duration_s: float, rng: np.random.Generator) -> list:
 
 
 def field_segments(duration_s: float, rng: np.random.Generator) -> list:
-    """random_segments with walks and turns at 0.5-2 m/s (and a walkway session in a third of the clips)."""
+    """random_segments with walks at 0.5-2 m/s and turns at 0.4-1.5 m/s; a walkway session
+    (`walkway_segments`) in a third of the clips."""
     if rng.random() < 1 / 3:
         return walkway_segments(duration_s, rng)
     return [field_pace(seg, rng) for seg in random_segments(duration_s, rng)]
@@ -401,6 +402,8 @@ def gait_params(c: Controls, body: Body, style: Optional[Style] = None) -> GaitP
     # Cadence grows with speed; taller people take slower strides.
     stride_hz = mix(np.maximum(0.8, 0.55 + 0.31 * walk_v), 0.95 + 0.17 * v, np.full_like(v, 1.1))
     stride_hz = stride_hz / np.sqrt(size) * st.cadence
+    if style is not None:  # a slow cadence at a fast pace would ask for strides no leg makes
+        stride_hz = np.maximum(stride_hz, v / (1.1 * body.height))
     walk_duty = 0.62 - 0.03 * np.clip(walk_v - 0.8, 0.0, 0.8) / 0.8
     duty = mix(walk_duty + st.duty, np.full_like(v, 0.37), np.full_like(v, 0.6))
     stride = 1.0 / stride_hz
