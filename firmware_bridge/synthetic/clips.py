@@ -21,6 +21,11 @@ Sensor model, per foot (facts read off the shared Moticon recordings):
   white + a bias up to 1 deg/s, quantised to 0.07 deg/s; pressures quantised to 0.25 N/cm²
   (the shared walks are quieter: 0.003 g and 0.1-0.2 deg/s at rest). Optionally the in-shoe
   residual pressure of an unloaded insole (`residual_pressure`).
+- Field variations (`make_clip(field=True)`, `FieldSensors`): what one pair of real insoles in a
+  shoe adds to the nominal model (heel-strike ring-down, the insole's wobble in the shoe, per-insole
+  and per-cell sensitivity, a forward CoP progression, noise levels), with the person's gait style
+  and paces varied too (synthetic.gait); weights_tools/TRAINING.md measures them against the shared
+  recordings.
 """
 from __future__ import annotations
 
