@@ -39,12 +39,24 @@ def s2m(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
                           text=True, timeout=timeout, cwd=REPO)
 
 
-def assert_on_floor(joints: np.ndarray, what: str) -> None:
+def assert_on_floor(joints: np.ndarray, what: str, slack: float = 0.0) -> None:
     soles = sole_heights(joints)
     assert np.isfinite(soles).all(), what
     typical, worst = float(np.median(soles)), float(np.abs(soles).max())
     assert abs(typical) <= TOLERANCE_M, f"{what}: the standing feet are {typical * 100:.1f} cm from y = 0"
-    assert worst <= JITTER_M, f"{what}: a frame's feet are {worst * 100:.1f} cm from y = 0"
+    assert worst <= JITTER_M + slack, f"{what}: a frame's feet are {worst * 100:.1f} cm from y = 0"
+
+
+def leg_length_spread(joints: np.ndarray) -> float:
+    """Largest change (m) of a leg's hip-knee-ankle length from its median over the frames: a BVH
+    keeps its template's bone lengths, so a frame whose legs the model made shorter or longer
+    stands that much higher or lower there."""
+    j = joints.astype(np.float64)
+    out = 0.0
+    for hip, knee, ankle in ((1, 2, 3), (5, 6, 7)):
+        length = np.linalg.norm(j[:, knee] - j[:, hip], axis=-1) + np.linalg.norm(j[:, ankle] - j[:, knee], axis=-1)
+        out = max(out, float(np.abs(length - np.median(length)).max()))
+    return out
 
 
 def test_placement_lifts_raw_poses_by_one_constant() -> None:
@@ -98,7 +110,9 @@ def test_every_replay_output_stands_on_the_floor(standing: Path, tmp_path: Path)
     jsonl = np.array([json.loads(line)["joints"] for line in outs[1].read_text().splitlines()])
     np.testing.assert_allclose(jsonl, joints, atol=1e-6)
     assert_on_floor(jsonl, ".jsonl")
-    assert_on_floor(read_bvh(outs[2])[1], ".bvh")
+    slack = leg_length_spread(joints)
+    assert slack < 0.03, f"the model's standing legs change length by {slack * 100:.1f} cm"
+    assert_on_floor(read_bvh(outs[2])[1], ".bvh", slack=slack)
     ring = np.load(tmp_path / "ring.npy")
     np.testing.assert_array_equal(ring, joints)
     assert_on_floor(ring, "ring")
