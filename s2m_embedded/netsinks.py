@@ -96,6 +96,7 @@ class _Pacer(threading.Thread):
                         continue
                     if sink._take_due(now):
                         ready.append((sink, sink._queue.popleft()))
+                        sink._sending += 1
                     else:
                         wait = min(wait, sink._due - now)
                 if not ready:
@@ -104,7 +105,9 @@ class _Pacer(threading.Thread):
             for sink, item in ready:  # the sends outside the lock: write() never waits for the network
                 sink._deliver(item)
             with self.cond:
-                self.cond.notify_all()  # a closing sink waits for its queue to empty
+                for sink, _ in ready:
+                    sink._sending -= 1
+                self.cond.notify_all()  # a closing sink waits for its queue to empty and its last send
 
 
 _PACER: Optional[_Pacer] = None
@@ -143,6 +146,7 @@ class PacedSink:
         self._limit = max(64, int(QUEUE_S * self.fps))
         self._due = 0.0  # when the next pose may go
         self.sent = 0  # poses sent
+        self._sending = 0  # poses the sender thread has taken from the queue and not yet delivered
         self.lost = 0  # poses not sent: dropped from a full queue, or the send failed
         self.errors: collections.Counter = collections.Counter()  # errno name -> count
         self._status_mark = (time.monotonic(), 0)
@@ -174,7 +178,7 @@ class PacedSink:
         consumer), then stop."""
         deadline = time.monotonic() + CATCH_UP_S + QUEUE_S / CATCH_UP_SPEED + 1.0
         with self._pacer.cond:
-            while self._queue and self.down_since is None and time.monotonic() < deadline:
+            while (self._queue or self._sending) and self.down_since is None and time.monotonic() < deadline:
                 self._pacer.cond.wait(0.1)
         self.abort()
         return []

@@ -61,16 +61,21 @@ class Browser:
         self._from_child, from_child_w = os.pipe()
 
         def wire() -> None:  # in the child: the pipes as fds 3 and 4, as --remote-debugging-pipe expects
-            # (via fds above 4 first: a pipe may already be 3 or 4, and dup2 onto itself keeps CLOEXEC)
-            high_r, high_w = os.dup(to_child_r) + 10, os.dup(from_child_w) + 10
-            os.dup2(to_child_r, high_r)
-            os.dup2(from_child_w, high_w)
-            os.dup2(high_r, 3)
-            os.dup2(high_w, 4)
+            # Via two fds above both pipe ends and above 4: a pipe end may already be 3 or 4 (and dup2
+            # onto itself keeps CLOEXEC), and a staging fd must never be the other pipe end, which
+            # dup2 would silently replace (Chromium then holds no write end and the pipe closes).
+            high = max(to_child_r, from_child_w, 4) + 1
+            os.dup2(to_child_r, high)
+            os.dup2(from_child_w, high + 1)
+            os.dup2(high, 3)
+            os.dup2(high + 1, 4)
 
+        # Nothing else of this process is inherited (close_fds runs after preexec_fn and keeps fds 3
+        # and 4): a test process holds many fds by then, and Chromium gives some fd numbers meanings
+        # of its own.
         self.proc = subprocess.Popen([exe, *FLAGS, f"--user-data-dir={self.profile}", "about:blank"],
                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                     stderr=self._log, preexec_fn=wire, close_fds=False)
+                                     stderr=self._log, preexec_fn=wire, close_fds=True, pass_fds=(3, 4))
         os.close(to_child_r)
         os.close(from_child_w)
         self._next_id = 0
