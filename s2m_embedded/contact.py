@@ -33,8 +33,12 @@ only), flat foot (both) and push-off (toes only) are told apart. From that:
 - legs: the locked ankle is moved onto its target by analytic two-bone IK (hip-knee-ankle, the knee
   keeps its hinge, thigh and shin keep their lengths); a loaded ball turns the foot bone onto its
   anchor, keeping its length. Hips, spine, arms and head only move with the root.
-- easing: lock weights ramp in and out over `ease_frames` frames (smoothstep), so locking and
-  unlocking never make a pop.
+- easing: lock weights ramp in over `ease_frames` frames (smoothstep), so locking never makes a
+  pop; a foot whose groups unload is free at once (holding it while the body moves on would leave it
+  behind), and a free foot's path is kept continuous instead: its ankle's step, and its toe's against
+  the ankle, change by at most `swing_accel` / `toe_accel` a frame, and what the network asks beyond
+  that (the planted foot's place against the network's at toe-off, a window seam that throws the
+  network's foot) is carried as an offset and let go over `swing_blend_frames` (`_Continuity`).
 
 Everything is causal: a frame's output depends on the frames up to it only, so the live stage
 (`ContactStage.process` per emitted chunk, its state carried across chunks) adds no latency and gives
@@ -80,6 +84,13 @@ class ContactParams:
     ease_frames: int = 4  # lock weights ramp over this many frames
     bias_decay: float = 0.85  # per frame, the correction velocity kept once no foot is locked
     max_foot_step: float = 0.08  # m per frame: the most a locked ankle moves
+    # m per frame per frame: the most a free ankle's step changes from one frame to the next (45 m/s^2;
+    # the synthetic truth's ankles reach 3.6 cm per frame per frame, the network's 20-44 at a window
+    # seam); what a released lock or a seam asks beyond it is carried as an offset and let go over
+    # `swing_blend_frames` (smoothstep)
+    swing_accel: float = 0.05
+    toe_accel: float = 0.04  # the same for the toe joint against its ankle (the truth's: 3.8 cm)
+    swing_blend_frames: int = 10
     max_correction: float = 0.015  # m per frame: the most the root's step may differ from the model's
     root_follow: float = 1.0  # per frame, the share of the way the root goes to where the feet want it
     root_hold: float = 0.2  # per frame, the share of the way the root goes back to the model's path
@@ -221,6 +232,7 @@ class _Foot:
     shown: Optional[List[float]] = None  # where the ankle was put in the last frame (world)
     spacing: Optional[List[float]] = None  # the network's ankle against the root, running mean (x, z)
     ins_off: List[float] = field(default_factory=lambda: [0.0, 0.0])  # where it is less where its INS puts it
+    path: Optional[_Continuity] = None  # the free ankle's continuity
 
 
 def _ease(x: float) -> float:
@@ -242,11 +254,17 @@ class ContactStage:
         self.ins = ins
         if self.params.ease_frames < 1:
             raise S2MError(f"ease_frames {self.params.ease_frames}: give at least 1")
+        if self.params.swing_blend_frames < 1:
+            raise S2MError(f"swing_blend_frames {self.params.swing_blend_frames}: give at least 1")
         self.reference = None if reference is None else np.asarray(reference, np.float64).reshape(2)
         self.floor = floor
         self.scale = scale
         self.geometry: Optional[FootGeometry] = None
         self._feet = [_Foot(), _Foot()]
+        p = self.params
+        self._toes = [_Continuity(p.toe_accel, p.swing_blend_frames) for _ in range(2)]
+        for ft in self._feet:
+            ft.path = _Continuity(p.swing_accel, p.swing_blend_frames)
         self._root = [0.0, 0.0, 0.0]  # corrected root of the last frame
         self._bias = [0.0, 0.0, 0.0]  # correction velocity (m/frame)
         self._model_root = [0.0, 0.0, 0.0]  # the Motion's root of the last frame
@@ -343,6 +361,8 @@ class ContactStage:
         contact, lock, root, want, active, toe_w, ball_anchor = self._run(rel, heel, ball, model_root, ld, ref,
                                                                           guided, swing)
         new_rel = _pin_legs(rel, root, active, want, toe_w, ball_anchor, self.geometry)
+        self._smooth_free_toes(new_rel, root, lock)
+        _toes_above_floor(new_rel, root, float(np.hypot(self.geometry.ball[0], self.geometry.ball[1])))
         guiding = self.ins is not None and float(np.max(self.ins.weight, initial=0.0)) > 0.0
         return _with_contact(motion, root, new_rel, contact, lock, "ins" if guiding else "on")
 
@@ -511,11 +531,15 @@ class ContactStage:
                     here = [here[0] + g * (sw[k][0] - here[0]), here[1] + g * (up - here[1]),
                             here[2] + g * (sw[k][1] - here[2])]
                 w = weights[k]
-                if g > 0.0 and not (ft.heel_pivot or ft.toe):
-                    # a released foot its INS carries leaves with the INS's speed at once: easing the
-                    # lock out would hold it back, and it would catch up with a jump
-                    w *= 1.0 - g
+                if not (ft.heel_pivot or ft.toe):
+                    # a released foot leaves with the network's (or its INS's) speed at once: easing
+                    # the lock out would hold it back while the body moves on, and it would catch up
+                    # with a jump; the continuity below takes it from where it stood
+                    w = 0.0
                 lock[f, k] = w
+                path = ft.path
+                assert path is not None
+                here = path.carry(here)
                 if w > 0.0:
                     tgt = targets[k]
                     want = [here[i] + w * (tgt[i] - here[i]) for i in range(3)]
@@ -530,7 +554,9 @@ class ContactStage:
                     toe_w[f, k] = ease[ft.ramp_toe]
                     ball_anchor[f, k] = ft.ball_anchor
                 else:
-                    want = here
+                    # a free foot: a release or a window seam is no pop
+                    want = path.limit(here)
+                path.show(want)
                 ft.shown = want
                 # a planted foot stands where it stands, not quite where its INS is: that offset is
                 # carried into the swing and let go over it, so the foot leaves without a jump
@@ -539,7 +565,7 @@ class ContactStage:
                     ft.ins_off = [want[0] - at[0], want[2] - at[1]]
                 else:
                     ft.ins_off = [ft.ins_off[0] * off_decay, ft.ins_off[1] * off_decay]
-                if w > 0.0 or g > 0.0:
+                if w > 0.0 or g > 0.0 or path.carried:
                     want_world[f, k] = want
                     active[f, k] = True
             if weights[0] > 0.0 or weights[1] > 0.0:
@@ -550,6 +576,34 @@ class ContactStage:
             root[f] = r
         self._root, self._bias, self._model_root = r, bias, prev_model
         return contact, lock.astype(F32), root, want_world, active, toe_w, ball_anchor
+
+    def _smooth_free_toes(self, rel: np.ndarray, root: np.ndarray, lock: np.ndarray) -> None:
+        """In place: each toe joint keeps the continuity its ankle has (`_Continuity`), turning the foot
+        bone about the ankle, its length kept; while its foot is locked what it carries is let go by the
+        lock's weight."""
+        for k, (_, _, ankle, toe) in enumerate(LEGS):
+            path = self._toes[k]
+            a_w = (root + rel[:, ankle - 1]).tolist()
+            t_w = (root + rel[:, toe - 1]).tolist()
+            weight = lock[:, k].tolist()
+            changed = []
+            for f in range(len(rel)):
+                a, t = a_w[f], t_w[f]
+                q = [t[0] - a[0], t[1] - a[1], t[2] - a[2]]  # the foot bone
+                want = path.carry(q, 1.0 - weight[f])
+                if weight[f] <= 0.0:
+                    want = path.limit(want)
+                if want != q:
+                    length = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+                    norm = math.sqrt(want[0] * want[0] + want[1] * want[1] + want[2] * want[2])
+                    if norm > 1e-9:
+                        want = [length * want[i] / norm for i in range(3)]
+                        changed.append((f, [a[i] + want[i] for i in range(3)]))
+                    else:
+                        want = q
+                path.show(want)
+            for f, w in changed:
+                rel[f, toe - 1] = [w[i] - root[f, i] for i in range(3)]
 
     def _root_from_feet(self, free: List[float], ankles: list, frame: list, f: int, ease: List[float],
                         a_now: List[List[float]], skip: Optional[list] = None, final: bool = False
@@ -617,6 +671,51 @@ class ContactStage:
             return list(free), weights, targets
         big = max(weights)
         return [(1.0 - big) * free[i] + big * acc[i] / total for i in range(3)], weights, targets
+
+
+class _Continuity:
+    """The path of one free point (a foot's ankle, or its toe against the ankle), kept smooth: its
+    per-frame step changes by at most `accel` (m per frame per frame); the rest of what its target
+    asks is carried as an offset and let go over `frames` frames (smoothstep, so the catching up is
+    fastest in the middle of a swing, not where the foot leaves or meets the floor)."""
+
+    def __init__(self, accel: float, frames: int) -> None:
+        self.accel = accel
+        self.blend = [1.0 - _ease(i / frames) for i in range(frames)]
+        self.shown: Optional[List[float]] = None  # where the joint was put in the last frame (world)
+        self.step = [0.0, 0.0, 0.0]  # its last step
+        self.carried: List[Tuple[List[float], int]] = []  # (offset, frames carried) per offset
+
+    def carry(self, target: List[float], share: float = 1.0) -> List[float]:
+        """`target` plus `share` of the carried offsets, each aged by this frame's travel."""
+        out = list(target)
+        kept = []
+        for v, age in self.carried:
+            b = share * self.blend[age]
+            out = [out[0] + b * v[0], out[1] + b * v[1], out[2] + b * v[2]]
+            if age + 1 < len(self.blend):
+                kept.append((v, age + 1))
+        self.carried = kept
+        return out
+
+    def limit(self, want: List[float]) -> List[float]:
+        """A free joint's place: `want`, unless its step would change by more than `accel`; the excess
+        is carried from the next frame on."""
+        if self.shown is None:
+            return want
+        dv = [want[i] - self.shown[i] - self.step[i] for i in range(3)]
+        size = math.sqrt(dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2])
+        if size <= self.accel:
+            return want
+        c = 1.0 - self.accel / size
+        excess = [c * dv[i] for i in range(3)]
+        self.carried.append(([-e for e in excess], 0))
+        return [want[i] - excess[i] for i in range(3)]
+
+    def show(self, point: List[float]) -> None:
+        if self.shown is not None:
+            self.step = [point[i] - self.shown[i] for i in range(3)]
+        self.shown = point
 
 
 def _hang(anchor: List[float], pitch: float, ex: float, ez: float, along: float, up: float) -> List[float]:
@@ -716,7 +815,6 @@ def _pin_legs(rel: np.ndarray, root: np.ndarray, active: np.ndarray, want: np.nd
         out[f, knee - 1] = new_knee
         out[f, ankle - 1] = new_ankle
         out[f, toe - 1] = new_ankle + length[:, None] * u2
-    _toes_above_floor(out, root, float(np.hypot(geo.ball[0], geo.ball[1])))
     return out
 
 

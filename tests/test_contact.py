@@ -123,7 +123,8 @@ def test_no_pop_at_lock_transitions(walk):
 
 def test_eased_lock_has_no_pop_even_when_the_model_foot_hovers():
     """A foot the model holds 6 cm above the floor and moving when the pressure says it landed: the
-    lock pulls it down and stops it over ease_frames, never in one frame."""
+    lock pulls it down and stops it over ease_frames, never in one frame; when it lifts, it is free at
+    once and leaves from where it stood."""
     clip = synthetic.make_clip(6.0, 11, segments=[("walk", 6.0)])
     j = clip.joints.astype(np.float64).copy()
     drift = np.zeros_like(j)
@@ -133,7 +134,8 @@ def test_eased_lock_has_no_pop_even_when_the_model_foot_hovers():
     params = contact.ContactParams(ease_frames=4)
     out = contact.apply_contact(motion, clip.insole, params=params)
     lock = out.lock[:, 0].astype(np.float64)
-    assert np.abs(np.diff(lock)).max() <= 0.85  # smoothstep over 4 frames: at most 0.84 a frame
+    assert np.diff(lock).max() <= 0.85  # smoothstep in over 4 frames: at most 0.84 a frame
+    assert np.diff(lock).min() == -1.0  # released at once
     rel = out.relative_joints.astype(np.float64)
     raw = motion.relative_joints.astype(np.float64)
     moved = np.linalg.norm(rel[:, 2] - raw[:, 2], axis=1)  # left ankle, root-relative
@@ -201,6 +203,8 @@ def test_bad_input_is_refused(walk):
         stage.process(gap, clip.insole[60:90])
     with pytest.raises(S2MError, match="ease_frames"):
         contact.ContactStage(contact.ContactParams(ease_frames=0))
+    with pytest.raises(S2MError, match="swing_blend_frames"):
+        contact.ContactStage(contact.ContactParams(swing_blend_frames=0))
 
 
 def _s2m(args: list, cwd, timeout: float = 180):
@@ -295,3 +299,62 @@ def test_a_model_jump_at_landing_is_not_passed_on():
     near = slice(land - 1, land + 8)
     assert raw_step[near].max() > 0.15
     assert step[near].max() <= params.max_foot_step + 1e-4, step[near]
+
+
+def _swing_frames(insole: np.ndarray, foot: int) -> np.ndarray:
+    """Frames in the middle of a foot's swings: at least 3 frames from either end of its stance."""
+    stance = contact.stance_mask(insole)[:, foot]
+    near = np.zeros(len(stance), bool)
+    for f in np.nonzero(stance[1:] != stance[:-1])[0] + 1:
+        near[max(0, f - 3):f + 4] = True
+    return np.nonzero(~stance & ~near)[0]
+
+
+def test_a_model_jump_in_swing_is_spread_and_let_go():
+    """The model throws the swinging left leg 25 cm forward (a window seam in mid-swing) and keeps it
+    there for the rest of the window: the free foot's step changes by at most swing_accel in that
+    frame, the offset is let go over swing_blend_frames, and then the foot is the model's again."""
+    clip = synthetic.make_clip(6.0, 13, segments=[("walk", 6.0)])
+    j = clip.joints.astype(np.float64).copy()
+    params = contact.ContactParams()
+    seam = int(_swing_frames(clip.insole, 0)[4])
+    j[seam:seam + 50, [2, 3, 4], 2] += 0.25  # knee, ankle and toe
+    raw = _motion(j)
+    out = contact.apply_contact(raw, clip.insole)
+    ankle = out.global_joints[:, 3].astype(np.float64)
+    step = np.diff(ankle, axis=0)  # step[i]: frame i -> i + 1
+    raw_step = np.linalg.norm(np.diff(raw.global_joints[:, 3].astype(np.float64), axis=0), axis=1)
+    raw_accel = np.linalg.norm(np.diff(np.diff(raw.global_joints[:, 3].astype(np.float64), axis=0), axis=0), axis=1)
+    assert raw_accel[seam - 2] > 0.2
+    accel = np.linalg.norm(step[seam - 1] - step[seam - 2])
+    assert accel <= params.swing_accel + 1e-4, accel
+    # the jump is spread: no step near the seam is more than a third of the model's
+    assert np.linalg.norm(step[seam - 3:seam + 6], axis=1).max() < 0.6 * raw_step[seam - 1]
+    # let go: the foot against the body is the model's again once the blend is over, if still free
+    after = seam + params.swing_blend_frames
+    rel_out = out.global_joints[after, 3] - out.global_joints[after, 0]
+    rel_raw = raw.global_joints[after, 3] - raw.global_joints[after, 0]
+    if out.lock[after, 0] == 0.0:
+        np.testing.assert_allclose(rel_out, rel_raw, atol=2e-3)
+
+
+def test_a_foot_released_behind_the_model_foot_leaves_without_a_jump():
+    """A model whose stance foot skates 25 cm forward (the planted foot stays behind it): at toe-off the
+    foot is free at once and catches up over the swing, its steps never far above the model's."""
+    clip = synthetic.make_clip(6.0, 17, segments=[("walk", 6.0)])
+    j = clip.joints.astype(np.float64).copy()
+    stance = contact.stance_mask(clip.insole)[:, 0]
+    skate = np.zeros(len(j))
+    run = 0.0
+    for f in range(1, len(j)):
+        run = run + 0.25 / 15 if stance[f] else 0.0  # forward during stance, back to the truth at lift
+        skate[f] = min(run, 0.25)
+    j[:, [2, 3, 4], 2] += skate[:, None]
+    raw = _motion(j)
+    out = contact.apply_contact(raw, clip.insole)
+    jump = contact.transition_jump(out.global_joints, clip.insole)
+    raw_jump = contact.transition_jump(raw.global_joints, clip.insole)
+    truth_jump = contact.transition_jump(clip.joints, clip.insole)
+    assert raw_jump > 20.0  # the model's foot snaps back at every lift
+    assert jump <= truth_jump + 0.5, (jump, truth_jump)
+    assert contact.skate(out.global_joints, clip.insole) < 0.1 * contact.skate(raw.global_joints, clip.insole)

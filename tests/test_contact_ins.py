@@ -127,7 +127,7 @@ def test_swinging_feet_follow_their_own_ins_where_the_legs_do_not_swing(jog) -> 
     fused = contact.apply_contact(raw, clip.insole, ins=track)
     j = _placed(fused)
     true_swing = _swing_speed(truth, clip.insole)
-    assert _swing_speed(body_only, clip.insole) < 0.8 * true_swing  # the body moves, the legs hardly swing
+    assert _swing_speed(raw.global_joints, clip.insole) < 0.5 * true_swing  # the legs hardly swing
     assert abs(_swing_speed(j, clip.insole) - true_swing) < 0.2 * true_swing  # the lock eases out and in
     legs_body, legs = (compute_metrics(x, truth)["MPJPE_legs"] for x in (body_only, j))
     assert legs < 0.6 * legs_body
@@ -141,10 +141,10 @@ def test_swinging_feet_follow_their_own_ins_where_the_legs_do_not_swing(jog) -> 
     assert contact.skate(j, clip.insole) < contact.skate(body_only, clip.insole) + 1.5
     assert np.median(np.abs(sole_heights(fused.global_joints)[stance.all(axis=1)])) < 0.01
     assert contact.bone_length_error(raw.global_joints, fused.global_joints) < 1e-5
-    # leaving the floor, the foot takes up the INS's speed without a jump (without the feet's INS it
-    # is thrown forward at each landing)
+    # leaving the floor, the foot takes up the INS's speed without a jump; without the feet's INS, the
+    # free foot's continuity catches up with the body the same way
     assert contact.transition_jump(j, clip.insole) < 1.6 * contact.transition_jump(truth, clip.insole)
-    assert contact.transition_jump(j, clip.insole) < 0.5 * contact.transition_jump(body_only, clip.insole)
+    assert contact.transition_jump(body_only, clip.insole) < 1.6 * contact.transition_jump(truth, clip.insole)
 
 
 def test_fusion_with_the_bundled_network_is_no_worse_against_the_truth() -> None:
