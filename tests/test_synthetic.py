@@ -469,3 +469,41 @@ def test_field_insoles_ring_at_heel_strike_and_wobble_in_the_shoe():
     standing = slice(20, 150)
     ratio = [c.insole_100[standing, 22].mean() / c.insole_100[standing, 47].mean() for c in (nominal, field)]
     assert abs(ratio[1] - ratio[0]) > 0.02
+
+
+def test_field_insoles_sample_on_their_own_clocks_and_lose_a_few_samples():
+    from firmware_bridge.frames import stream_frames
+    from firmware_bridge.resample import FLAG_INPUT_FILLED
+    from firmware_bridge.synthetic import recorded_frames
+
+    nominal = make_clip(20.0, 5)
+    assert nominal.timing is None
+    clip = make_clip(20.0, 5, field=True)
+    timing = clip.timing
+    assert timing is not None and min(timing.phase_s) == 0.0 and max(timing.phase_s) < 0.01
+    samples = list(clip.samples())
+    for k, side in enumerate(SIDES):
+        own = [s for s in samples if s.side == side]
+        t = np.array([s.t_us for s in own])
+        seq = np.array([s.seq for s in own])
+        # its own instants: the grid shifted by its phase, each lost sample a gap in its sequence
+        assert np.array_equal(t, np.rint((clip.t_100[seq] + timing.phase_s[k]) * 1e6).astype(np.int64))
+        lost = len(clip.t_100) - len(own)
+        assert lost == int((np.diff(seq) - 1).sum())
+        assert lost <= 0.02 * len(clip.t_100)
+        # readings stay quantised as the device's
+        p = np.stack([s.pressure for s in own])
+        assert np.allclose(p / 0.25, np.round(p / 0.25))
+    assert np.all(np.diff([s.t_us for s in samples]) >= 0)  # one stream in time order
+    assert sum(len(clip.t_100) - sum(s.side == side for s in samples) for side in SIDES) > 0
+    table = stream_frames(clip.samples())
+    assert len(table) == len(clip.t)
+    assert (table.flags & FLAG_INPUT_FILLED).any()  # frames across a lost sample are marked
+    rec = recorded_frames(clip)  # the training path takes it as it comes
+    assert np.array_equal(rec.insole, table.features)
+    # the late side's frames are its readings interpolated a few milliseconds later: close to the
+    # clip's own frames, not equal
+    late = int(np.argmax(timing.phase_s))
+    sl = slice(late * FEATURES_PER_SIDE, late * FEATURES_PER_SIDE + 16)
+    diff = np.abs(table.features[:, sl] - clip.insole_imu_frame[:, sl]).mean()
+    assert 0.0 < diff < 0.5

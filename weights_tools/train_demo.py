@@ -135,9 +135,10 @@ class _Serial:
 
 def cached_training_data(args: argparse.Namespace, log: Optional[TextIO] = None) -> TrainingData:
     """make_training_data, or the arrays an earlier run saved with the same --data-cache, --seed,
-    --clips, --clip-seconds and --generator (a continued run then gets the same data, and the same
-    normalizer, without making the clips again)."""
-    key = {"seed": args.seed, "clips": args.clips, "clip_seconds": args.clip_seconds, "generator": args.generator}
+    --clips, --clip-seconds and --generator, by the same generator version (a continued run then
+    gets the same data, and the same normalizer, without making the clips again)."""
+    key = {"seed": args.seed, "clips": args.clips, "clip_seconds": args.clip_seconds, "generator": args.generator,
+           "generator_version": synthetic.GENERATOR_VERSION}
     path = Path(args.data_cache) if args.data_cache else None
     if path is not None and path.is_file():
         with np.load(path, allow_pickle=False) as z:

@@ -7,6 +7,7 @@ from . import gait
 from .clips import (
     CELL_AREA,
     DEVICE_HZ,
+    GENERATOR_VERSION,
     MODEL_HZ,
     RecordedClip,
     SyntheticClip,
@@ -17,7 +18,5 @@ from .clips import (
     recorded_frames,
 )
 
-__all__ = ["CELL_AREA", "DEVICE_HZ", "MODEL_HZ", "RecordedClip", "SyntheticClip", "recorded_frames",
-           "as_recorded",
-           "dataset_seed", "gait", "make_clip",
-           "make_dataset"]
+__all__ = ["CELL_AREA", "DEVICE_HZ", "GENERATOR_VERSION", "MODEL_HZ", "RecordedClip", "SyntheticClip",
+           "recorded_frames", "as_recorded", "dataset_seed", "gait", "make_clip", "make_dataset"]

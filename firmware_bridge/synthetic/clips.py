@@ -23,7 +23,8 @@ Sensor model, per foot (facts read off the shared Moticon recordings):
   residual pressure of an unloaded insole (`residual_pressure`).
 - Field variations (`make_clip(field=True)`, `FieldSensors`): what one pair of real insoles in a
   shoe adds to the nominal model (heel-strike ring-down, the insole's wobble in the shoe, per-insole
-  and per-cell sensitivity, a forward CoP progression, noise levels), with the person's gait style
+  and per-cell sensitivity, a forward CoP progression, noise levels, each insole sampling on its own
+  clock and losing a few samples: `SideTiming`), with the person's gait style
   and paces varied too (synthetic.gait); weights_tools/TRAINING.md measures them against the shared
   recordings.
 """
@@ -56,6 +57,9 @@ CELL_AREA = np.array([12.4, 11.1, 13.4, 13.1, 13.1, 13.0, 18.0, 18.2,
 # hallux, cell 14, carries the push-off).
 _CELL_GAIN = np.array([1.5, 1.2, 1.0, 0.9, 0.6, 0.8, 0.08, 1.1,
                        0.8, 0.55, 0.75, 0.9, 1.4, 2.3, 0.7, 0.9])
+# What a training-data cache records: a change of make_clip's output changes it, so data made
+# before is never taken for data made now.
+GENERATOR_VERSION = 3
 PRESSURE_STEP = 0.25  # N/cm²
 ACC_STEP = 1.0 / 2048  # g
 GYRO_STEP = 0.07  # deg/s
@@ -103,6 +107,25 @@ class FieldSensors:
     gyro_noise_dps: float
 
 
+@dataclass(frozen=True)
+class SideTiming:
+    """When each insole of a pair samples (`make_clip(field=True)`): each runs on its own clock, so
+    its samples fall `phase_s` after the device-rate grid (the earlier side at 0, the other within
+    one period), and a share `drop` of each side's samples never arrives (radio, a full buffer);
+    `seed` picks which."""
+
+    phase_s: Tuple[float, float]  # L, R
+    drop: Tuple[float, float]
+    seed: int
+
+
+def random_side_timing(rng: np.random.Generator) -> SideTiming:
+    late = float(rng.uniform(0.0, 1.0 / DEVICE_HZ))
+    phase = (0.0, late) if rng.random() < 0.5 else (late, 0.0)
+    return SideTiming(phase_s=phase, drop=(float(rng.uniform(0.0, 0.01)), float(rng.uniform(0.0, 0.01))),
+                      seed=int(rng.integers(2**31)))
+
+
 def random_field_sensors(rng: np.random.Generator) -> FieldSensors:
     return FieldSensors(
         shock_g=float(rng.uniform(2.5, 5.0)), shock_sigma=float(rng.uniform(0.5, 0.9)),
@@ -139,9 +162,14 @@ class SyntheticClip:
     contact_100: np.ndarray  # [N, 2] bool, foot on the ground
     frame_to_sample: np.ndarray = field(repr=False)  # [F] the 100 Hz sample each 30 Hz frame reads
     device_hz: int = DEVICE_HZ
+    timing: Optional[SideTiming] = None  # None: both sides sample together at the 100 Hz instants
 
     def samples(self) -> Iterator[Sample]:
-        """The device stream: per 100 Hz instant a left then a right Sample (IMU-frame values)."""
+        """The device stream: per 100 Hz instant a left then a right Sample (IMU-frame values); with
+        `timing`, each side at its own instants (in time order) and with its lost samples left out."""
+        if self.timing is not None:
+            yield from self._timed_samples(self.timing)
+            return
         raw = self.insole_100_imu_frame
         for n in range(len(self.t_100)):
             t_us = int(round(float(self.t_100[n]) * 1e6))
@@ -152,6 +180,30 @@ class SyntheticClip:
                     pressure=row[PRESSURE].copy(), acc=row[ACC].copy(), gyro=row[GYRO].copy(),
                     force=float(row[FORCE]), cop=row[COP].copy(),
                 )
+
+
+    def _timed_samples(self, timing: SideTiming) -> Iterator[Sample]:
+        # A side's reading at its own instant: the 100 Hz signal interpolated there (held at the
+        # clip's end) and quantised again as the device quantises; force and CoP interpolated.
+        t = np.asarray(self.t_100, np.float64)
+        raw = self.insole_100_imu_frame.astype(np.float64)
+        rng = np.random.default_rng(timing.seed)
+        streams = []
+        for s, side in enumerate(SIDES):
+            o = s * FEATURES_PER_SIDE
+            at = t + timing.phase_s[s]
+            rows = np.stack([np.interp(at, t, raw[:, o + c]) for c in range(FEATURES_PER_SIDE)], -1)
+            rows[:, PRESSURE] = np.maximum(_quantise(rows[:, PRESSURE], PRESSURE_STEP), 0.0)
+            rows[:, ACC] = _quantise(rows[:, ACC], ACC_STEP)
+            rows[:, GYRO] = _quantise(rows[:, GYRO], GYRO_STEP)
+            keep = rng.random(len(t)) >= timing.drop[s]
+            keep[0] = keep[-1] = True  # the recording's edges stay where the clip's are
+            t_us = np.rint(at * 1e6).astype(np.int64)
+            streams += [(int(t_us[n]), s, n, side, rows[n].astype(np.float32)) for n in np.nonzero(keep)[0]]
+        streams.sort(key=lambda x: (x[0], x[1]))
+        for t_us_n, _, n, side, row in streams:
+            yield Sample(side=side, seq=int(n) & 0xFFFF, t_us=t_us_n, pressure=row[PRESSURE].copy(),
+                         acc=row[ACC].copy(), gyro=row[GYRO].copy(), force=float(row[FORCE]), cop=row[COP].copy())
 
 
 # ----------------------------------------------------------------------------- conversions
@@ -408,6 +460,7 @@ def make_clip(duration_s: float = 60.0, seed: Union[int, Sequence[int]] = 0, *,
     n100 = int(round(duration_s * DEVICE_HZ))
     n30 = int(round(duration_s * MODEL_HZ))
     sensors = _sensor_frames(motion, rng, n100, noise, residual_pressure, sensors_field, frng)
+    timing = random_side_timing(frng) if frng is not None else None  # drawn last: the draws before stay
 
     i0 = gait.LEAD_S * gait.GRID_HZ
     i100 = i0 + _DECIM_100 * np.arange(n100)
@@ -439,6 +492,7 @@ def make_clip(duration_s: float = 60.0, seed: Union[int, Sequence[int]] = 0, *,
         imu_rot_100=sensors["imu_rot"].astype(f32),
         contact_100=sensors["contact"],
         frame_to_sample=pick,
+        timing=timing,
     )
 
 
