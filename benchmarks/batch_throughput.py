@@ -20,6 +20,7 @@ comparison fair, not the absolute figures.
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import statistics
 import subprocess
@@ -27,7 +28,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Callable, Dict, List
+from typing import Any, Callable, Dict, List, Tuple
 
 from firmware_bridge.synthetic import make_clip
 from s2m_embedded.batch import BatchConfig, replay_recording, run_batch
@@ -83,7 +84,8 @@ def singles_runner(corpus: Path, work: Path, model: Path, steps: int) -> Callabl
     return go
 
 
-def rounds_of(configs: Dict[str, Callable[[], Any]], rounds: int) -> Dict[str, float]:
+def rounds_of(configs: Dict[str, Callable[[], Any]], rounds: int) -> Tuple[Dict[str, float], Dict[str, List[float]]]:
+    """Each config once a round, the order reversed every other round: medians and every round's time."""
     times: Dict[str, List[float]] = {k: [] for k in configs}
     names = list(configs)
     for r in range(rounds):
@@ -91,7 +93,7 @@ def rounds_of(configs: Dict[str, Callable[[], Any]], rounds: int) -> Dict[str, f
         for name in order:
             times[name].append(timed(configs[name]))
             print(f"  round {r + 1}: {name:<22} {times[name][-1]:7.2f} s", file=sys.stderr, flush=True)
-    return {k: statistics.median(v) for k, v in times.items()}
+    return {k: statistics.median(v) for k, v in times.items()}, times
 
 
 def main() -> int:
@@ -131,23 +133,29 @@ def main() -> int:
         if cluster is not None:
             configs["batch, 2-worker cluster"] = batch_runner(corpus, work, model, args.steps,
                                                               scheduler=cluster.scheduler_address)
-        med = rounds_of(configs, args.rounds)
+        med, every = rounds_of(configs, args.rounds)
         base = med["batch, 1 worker"]
         for name, t in med.items():
             print(f"  {name:<26} {t:7.2f} s  {motion_s / t:6.2f} motion-s/s  {base / t:5.2f}x one worker")
         speedup = base / med["batch --jobs 2"]
-        print(f"  2 workers / 1 worker: {speedup:.2f}x (target >= {TARGET_SPEEDUP}x) "
-              f"{'MET' if speedup >= TARGET_SPEEDUP else 'NOT MET'}")
+        # the same round's runs follow each other: their ratio is what the machine's drift leaves alone
+        per_round = [a / b for a, b in zip(every["batch, 1 worker"], every["batch --jobs 2"])]
+        print(f"  2 workers / 1 worker: {speedup:.2f}x of the medians, each round "
+              f"{', '.join(f'{x:.2f}x' for x in per_round)} (target >= {TARGET_SPEEDUP}x) "
+              f"{'MET' if min(speedup, *per_round) >= TARGET_SPEEDUP else 'NOT MET'}")
         if cluster is not None:
             over = med["batch, 2-worker cluster"] / med["batch --jobs 2"] - 1
-            print(f"  cluster overhead vs --jobs 2: {100 * over:+.1f} % of the corpus time (target <= "
+            rounds_over = [a / b - 1 for a, b in zip(every["batch, 2-worker cluster"], every["batch --jobs 2"])]
+            print(f"  cluster overhead vs --jobs 2: {100 * over:+.1f} % of the corpus time of the medians, each "
+                  f"round {', '.join(f'{100 * x:+.1f} %' for x in rounds_over)} (target <= "
                   f"{100 * TARGET_OVERHEAD:.0f} %) {'MET' if over <= TARGET_OVERHEAD else 'NOT MET'}")
 
         if args.short > 0:
             overhead_per_task(args, work, cluster)
     if cluster is not None:
         cluster.close()
-    print("(the machine is shared with other agents' work: absolute figures move with its load)")
+    print(f"(load average at the end {os.getloadavg()[0]:.2f}; absolute figures move with the machine's speed, "
+          "the ratios much less)")
     return 0
 
 
@@ -179,7 +187,7 @@ def overhead_per_task(args: argparse.Namespace, work: Path, cluster: Any) -> Non
     if cluster is not None:
         short_configs["batch, 2-worker cluster"] = batch_runner(short, work, tiny, 1,
                                                                 scheduler=cluster.scheduler_address)
-    smed = rounds_of(short_configs, args.rounds)
+    smed, _ = rounds_of(short_configs, args.rounds)
     work_s = smed["plain loop"]
     for name, t in smed.items():
         workers = 1 if name in ("plain loop", "batch, 1 worker") else 2

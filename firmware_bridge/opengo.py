@@ -350,8 +350,10 @@ def _map_columns(path: Path, names: List[str], line_no: int) -> Tuple[List[int],
             feature_cols[side_offset(side) + j] = col
     if missing:
         hint = " (columns must be tab-separated)" if len(names) < 3 else ""
+        shown = ", ".join(repr(m) for m in missing[:4])
+        more = f" and {len(missing) - 4} more of the 50" if len(missing) > 4 else ""
         raise BridgeError(f"{path}:{line_no}: not a Moticon OpenGo export of both insoles: the '# time' line "
-                          f"lacks {', '.join(repr(m) for m in missing)}{hint}")
+                          f"lacks {shown}{more}{hint}")
     events: Dict[str, List[Optional[int]]] = {}
     used = set(feature_cols) | {0}
     for key, col in by_key.items():

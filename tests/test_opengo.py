@@ -140,8 +140,9 @@ def test_not_an_opengo_export(recordings_dir: Path, tmp_path: Path) -> None:
     assert "\n" not in str(err.value)
     csv = tmp_path / "export.csv"
     csv.write_text("# time,left pressure 1[N/cm²]\n0.00,1.0\n", encoding="utf-8")
-    with pytest.raises(BridgeError, match=r"export.csv:1: .*lacks 'left pressure 1'.*tab-separated"):
+    with pytest.raises(BridgeError, match=r"export.csv:1: .*lacks 'left pressure 1'.*tab-separated") as err:
         read_opengo(csv)
+    assert "and 46 more of the 50" in str(err.value) and len(str(err.value)) < 300  # one readable line
     meta, names, rows = split_file(recordings_dir / FAST)
     gone = names.index("right angular Z[dps]")
     no_gyro = write_export(tmp_path / "no_gyro.txt", meta, names[:gone] + names[gone + 1:],
