@@ -4,8 +4,9 @@
 #   sudo tools/arm64_check.sh [ROOT]        (default ROOT: /var/tmp/s2m-arm64-bookworm)
 #
 # Builds (once) an arm64 Debian bookworm root with debootstrap, run through qemu-user-static's
-# binfmt handler, then for two NumPy builds -- the PyPI wheel (OpenBLAS) in a venv, and Debian's own
-# python3-numpy (reference BLAS from libblas3) -- runs `s2m info --system`, `s2m demo --seconds 5`
+# binfmt handler, then for three NumPy builds -- the PyPI wheel (OpenBLAS) in a venv, Debian's own
+# python3-numpy with the reference BLAS (libblas3), and the same with libopenblas0-pthread installed,
+# the fix the runtime's warning names -- runs `s2m info --system`, `s2m demo --seconds 5`
 # (timed), a torch-free test subset, and compares the demo's poses with the host's (max joint
 # difference in metres). QEMU_CPU=cortex-a72 by default (S2M_QEMU_CPU=cortex-a76 for a Pi 5): qemu's
 # default `max` model lets OpenBLAS pick SME kernels that qemu emulates ~15x slower.
@@ -68,9 +69,25 @@ fi
 say "host reference: s2m demo --seconds $SECONDS_DEMO"
 (cd "$REPO" && PYTHONPATH="$REPO" "$HOST_PY" -m s2m_embedded.cli demo --seconds "$SECONDS_DEMO" -o "$WORK/host" | tail -3)
 
+# Debian's numpy with OpenBLAS: the fix the warning names (libopenblas0-pthread takes over
+# libblas.so.3 through Debian's alternatives); the reference BLAS is put back for the debian run.
+BLAS_ALT=libblas.so.3-aarch64-linux-gnu
+if [ ! -e "$ROOT/usr/lib/aarch64-linux-gnu/openblas-pthread/libblas.so.3" ]; then
+    say "libopenblas0-pthread into the root (apt)"
+    in_root "apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libopenblas0-pthread >/dev/null" \
+        || echo "arm64_check: apt could not install libopenblas0-pthread; the debian-openblas run is left out" >&2
+fi
+
 status=0
-for build in wheel debian; do
-    if [ "$build" = wheel ]; then py=/opt/wheel/bin/python; else py=/usr/bin/python3; fi
+for build in wheel debian debian-openblas; do
+    case $build in
+        wheel) py=/opt/wheel/bin/python ;;
+        debian) py=/usr/bin/python3
+                in_root "update-alternatives --quiet --set $BLAS_ALT /usr/lib/aarch64-linux-gnu/blas/libblas.so.3" 2>/dev/null || true ;;
+        debian-openblas) py=/usr/bin/python3
+                [ -e "$ROOT/usr/lib/aarch64-linux-gnu/openblas-pthread/libblas.so.3" ] || continue
+                in_root "update-alternatives --quiet --set $BLAS_ALT /usr/lib/aarch64-linux-gnu/openblas-pthread/libblas.so.3" || { status=1; continue; } ;;
+    esac
     say "arm64 ($CPU), NumPy $build: $py"
     in_root "$py -c 'import numpy; print(\"numpy\", numpy.__version__)'; $py -m s2m_embedded.cli info --system" || status=1
     start=$(date +%s.%N)
@@ -87,4 +104,5 @@ print(f"arm64 against host: max joint difference {np.abs(a - b).max():.3g} m ove
 PY
     in_root "timeout 1800 $py -m pytest -q -rfE -p no:cacheprovider $TESTS 2>&1 | tail -25" || status=1
 done
+in_root "update-alternatives --quiet --set $BLAS_ALT /usr/lib/aarch64-linux-gnu/blas/libblas.so.3" 2>/dev/null || true
 exit $status
