@@ -54,6 +54,7 @@ from .cli_args import (
 )
 from .errors import S2MError
 from .live import AdaptiveReconstructor, StepGovernor, choose_setting, measure_window_s, window_time_model
+from .live_ins import LiveIns
 from .live_session import InputThread, Publisher, run_session
 from .model import load_model
 from .outputs import StreamingOutputs
@@ -207,8 +208,8 @@ def run(args: argparse.Namespace) -> int:
         "hop": recon.hop, "latency_target_s": args.latency, "vertical_th": bool(args.vertical_th), "gain": gain,
         "calibration_s": calibration_s, "fps": FPS,
         "max_gap_s": max_gap_s, "source_kind": "live",
-        # live the INS has no track yet (contact_ins.py): "ins" plants the feet as "on" does
-        "contact": "off" if args.contact == "off" else "on",
+        # live, the INS guides the root from the strides seen so far (live_ins.py)
+        "contact": args.contact,
     }
     counters = Counters(steps=recon.steps, window=model.window)
     stop = threading.Event()
@@ -253,11 +254,12 @@ def run(args: argparse.Namespace) -> int:
         options.clock = clock
         source = open_source(spec, options)
         frames: queue.Queue[Any] = queue.Queue()
+        live_ins = LiveIns() if args.contact == "ins" else None
         reader = InputThread(source, FramePipeline(gain, calibration_s, max_gap_s), recorder, frames, stop,
-                             counters, args.idle_exit)
+                             counters, args.idle_exit, ins=live_ins)
         status = StatusThread(counters, source, printer, status_done)
         status.extra = net.status if net is not None else None
-        publisher = Publisher(sinks, counters, contact=args.contact != "off")
+        publisher = Publisher(sinks, counters, contact=args.contact != "off", ins=live_ins)
         inputs = spec + (f" + {args.port_right}" if args.port_right else "")
         printer(f"{inputs} -> {model_file.name} (W {model.window}, hop {recon.hop}, {recon.steps} steps "
                 f"{args.sampler})"

@@ -970,5 +970,6 @@ def add_contact_argument(parser: argparse.ArgumentParser) -> None:
                         help="contact stage: plant the feet the insoles say are down. ins (default): and move the "
                              "root by the insoles' own foot-mounted INS where the device-rate samples are there and "
                              "its strides pass its checks (OpenGo exports and session files in replay and batch, "
-                             "demo's synthetic stream), elsewhere (an .npz, live) as on; on: the root follows the "
+                             "demo's synthetic stream; live, from the strides seen so far), elsewhere (an .npz) "
+                             "as on; on: the root follows the "
                              "planted feet and the network's steps; off: the network's raw output")

@@ -28,6 +28,7 @@ from .contact import ContactStage
 from .errors import S2MError
 from .floor import FloorPlacement
 from .live import AdaptiveReconstructor, StepGovernor
+from .live_ins import LiveIns
 from .outputs import FLAG_STEPS_CHANGED, contact_flags
 from .sequence import FPS, Motion
 from .session_file import SessionRecorder
@@ -43,9 +44,10 @@ class InputThread(threading.Thread):
 
     def __init__(self, source: SampleSource, pipeline: FramePipeline, recorder: Optional[SessionRecorder],
                  frames: queue.Queue[Any], stop: threading.Event, counters: Counters,
-                 idle_exit_s: Optional[float]) -> None:
+                 idle_exit_s: Optional[float], ins: Optional[LiveIns] = None) -> None:
         super().__init__(name="s2m-input", daemon=True)
         self.source, self.pipeline, self.recorder = source, pipeline, recorder
+        self.ins = ins  # the live INS guide keeps the recent samples
         self.frames, self.stop, self.counters = frames, stop, counters
         self.idle_exit_s = idle_exit_s
         self.error: Optional[BaseException] = None
@@ -113,6 +115,8 @@ class InputThread(threading.Thread):
         with c.lock:
             c.samples += 1
             c.samples_by_side[sample.side] = c.samples_by_side.get(sample.side, 0) + 1
+        if self.ins is not None:
+            self.ins.add(sample)
         self._emit(self.pipeline.push(sample), arrived)
 
     def _emit(self, made: List[ModelFrame], now: float) -> None:
@@ -128,10 +132,13 @@ class Publisher:
     """Poses -> (contact stage ->) every sink, with the frames' times, flags and insole features, in
     the outputs' world frame (floor.py: the first window fixes the floor, as `s2m replay` does)."""
 
-    def __init__(self, sinks: Sequence[PoseSink], counters: Counters, contact: bool = False) -> None:
+    def __init__(self, sinks: Sequence[PoseSink], counters: Counters, contact: bool = False,
+                 ins: Optional[LiveIns] = None) -> None:
         self.sinks, self.counters = list(sinks), counters
-        # causal, fed each window's poses as they come: adds no latency
-        self.stage: Optional[ContactStage] = ContactStage() if contact else None
+        # causal, fed each window's poses as they come: adds no latency; with `ins` (live_ins.py) the
+        # insoles' INS guides its root
+        self.ins = ins if contact else None
+        self.stage: Optional[ContactStage] = self._new_stage() if contact else None
         self.pending: Deque[Tuple[ModelFrame, float]] = collections.deque()  # pushed, not yet published
         self.published = 0
         self.seams: set = set()
@@ -153,7 +160,9 @@ class Publisher:
             return
         if self.pending[0][0].flags & FLAG_INPUT_GAP:
             if self.stage is not None:
-                self.stage = ContactStage()
+                if self.ins is not None:
+                    self.ins.reset()
+                self.stage = self._new_stage()
             self.floor.new_segment()
         taken = [self.pending.popleft() for _ in range(n)]
         flags = np.array([f.flags for f, _ in taken], np.uint32)
@@ -163,6 +172,8 @@ class Publisher:
         t = np.array([f.t_s for f, _ in taken], np.float64)
         insole = np.stack([f.features for f, _ in taken])
         if self.stage is not None:
+            if self.ins is not None:
+                self.ins.extend(motion.start, t, insole, motion.root)
             motion = self.stage.process(motion, insole)
             flags |= contact_flags(motion)
         motion = self.floor.place(motion)  # after the contact stage, which puts planted feet near 0 itself
@@ -184,6 +195,10 @@ class Publisher:
             for sink in self.sinks:
                 sink.flush()
             self._last_flush = now
+
+
+    def _new_stage(self) -> ContactStage:
+        return ContactStage(ins=None if self.ins is None else self.ins.track)
 
 
 def window_budget(hop: int, speed: float, latency: Optional[float] = None) -> float:

@@ -197,15 +197,17 @@ def test_run_with_a_hop_replays_to_the_same_poses(small, tmp_path: Path) -> None
     sim, device = _simulate(6, speed=1)
     record, live = tmp_path / "session.txt", tmp_path / "live.npz"
     try:
+        # --contact on: the replay below makes the same poses (live, `ins` guides the root by the strides
+        # seen so far, a replay by the whole recording)
         run = subprocess.run([*CLI, "run", "--model", str(path), "--port", device, "--steps", "2", "--min-steps", "2",
-                              "--hop", "2", "--idle-exit", "1.5", "--record", str(record), "-o", str(live)],
+                              "--hop", "2", "--idle-exit", "1.5", "--contact", "on", "--record", str(record),
+                              "-o", str(live)],
                              capture_output=True, text=True, timeout=120)
     finally:
         sim.kill()
     assert run.returncode == 0, run.stderr
     assert "hop 2" in run.stderr and "frame-to-pose latency" in run.stderr, run.stderr
     assert "Hop: 2" in record.read_text(encoding="utf-8")
-    # live has no INS track to guide the contact stage's root: the replay that matches it is --contact on
     replay = subprocess.run([*CLI, "replay", str(record), "--quiet", "--contact", "on",
                              "-o", str(tmp_path / "replay.npz")],
                             capture_output=True, text=True, timeout=120)

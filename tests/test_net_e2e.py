@@ -67,9 +67,11 @@ def test_udp_stream_to_ring_and_tail_gives_the_replayed_frames(recordings_dir: P
     port = free_udp_port()
     name = f"s2m_test_udp_{os.getpid()}"
     live, record = tmp_path / "live.npz", tmp_path / "rec.txt"
+    # --contact on: a replay of the export makes the same poses (live, `ins` guides the root by the strides
+    # seen so far, a replay by the whole recording)
     run = subprocess.Popen([*CLI, "run", "--source", f"udp://127.0.0.1:{port}", "--steps", "2", "--min-steps", "2",
-                            "--ring", name, "--ring-capacity", "4096", "-o", str(live), "--record", str(record),
-                            "--idle-exit", "1.5"],
+                            "--contact", "on", "--ring", name, "--ring-capacity", "4096", "-o", str(live),
+                            "--record", str(record), "--idle-exit", "1.5"],
                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO)
     tail = None
     try:
@@ -95,7 +97,6 @@ def test_udp_stream_to_ring_and_tail_gives_the_replayed_frames(recordings_dir: P
     assert "· bad input: " in text.split("stopped (")[0]  # and on the status lines while it ran
 
     replay_npz = tmp_path / "replay.npz"
-    # live has no INS track to guide the contact stage's root: the replay that matches it is --contact on
     replay = subprocess.run([*CLI, "replay", str(recordings_dir / FAST), "--steps", "2", "--quiet", "--contact", "on",
                              "-o", str(replay_npz)], capture_output=True, text=True, timeout=120, cwd=REPO)
     assert replay.returncode == 0, replay.stderr

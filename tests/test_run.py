@@ -123,8 +123,10 @@ def test_live_session_to_ring_and_files_stops_cleanly_on_sigterm(bundles: dict, 
     sim, device = simulate(walk, speed=8)
     reader = subprocess.Popen([sys.executable, "-c", READER, name, str(tmp_path / "ring.npy")],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # --contact on: the replay below makes the same poses from the recording (with `ins` the live guide
+    # sees the strides as they arrive, a replay the whole recording; test_live_ins.py covers it)
     run = Proc([*CLI, "run", "--model", str(bundles[8]), "--port", device, "--steps", "4", "--min-steps", "4",
-                "--ring", name, "--ring-capacity", "8192", "--record", str(record),
+                "--contact", "on", "--ring", name, "--ring-capacity", "8192", "--record", str(record),
                 *[a for p in out.values() for a in ("-o", str(p))]])
     try:
         # at least 200 poses out (a status line says how many), however busy this machine is
@@ -169,7 +171,6 @@ def test_live_session_to_ring_and_files_stops_cleanly_on_sigterm(bundles: dict, 
     # the recording replays to the same frames, and (same model, steps, seed from its header) poses
     lines = record.read_text(encoding="utf-8").splitlines()
     assert lines[0] == "# s2m session: 1" and lines[-1].startswith("# End: complete")
-    # live has no INS track to guide the contact stage's root: the replay that matches it is --contact on
     replay = subprocess.run([*CLI, "replay", str(record), "--contact", "on", "-o", str(tmp_path / "replay.npz")],
                             capture_output=True, text=True, timeout=60)
     assert replay.returncode == 0, replay.stderr
