@@ -72,6 +72,11 @@ say "host reference: s2m demo --seconds $SECONDS_DEMO"
 # Debian's numpy with OpenBLAS: the fix the warning names (libopenblas0-pthread takes over
 # libblas.so.3 through Debian's alternatives); the reference BLAS is put back for the debian run.
 BLAS_ALT=libblas.so.3-aarch64-linux-gnu
+LAPACK_ALT=liblapack.so.3-aarch64-linux-gnu
+LIB=/usr/lib/aarch64-linux-gnu
+# NumPy links both: the reference LAPACK would not pull OpenBLAS in, OpenBLAS's LAPACK would
+use_reference="update-alternatives --quiet --set $BLAS_ALT $LIB/blas/libblas.so.3 && update-alternatives --quiet --set $LAPACK_ALT $LIB/lapack/liblapack.so.3"
+use_openblas="update-alternatives --quiet --set $BLAS_ALT $LIB/openblas-pthread/libblas.so.3 && update-alternatives --quiet --set $LAPACK_ALT $LIB/openblas-pthread/liblapack.so.3"
 if [ ! -e "$ROOT/usr/lib/aarch64-linux-gnu/openblas-pthread/libblas.so.3" ]; then
     say "libopenblas0-pthread into the root (apt)"
     in_root "apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libopenblas0-pthread >/dev/null" \
@@ -83,10 +88,10 @@ for build in wheel debian debian-openblas; do
     case $build in
         wheel) py=/opt/wheel/bin/python ;;
         debian) py=/usr/bin/python3
-                in_root "update-alternatives --quiet --set $BLAS_ALT /usr/lib/aarch64-linux-gnu/blas/libblas.so.3" 2>/dev/null || true ;;
+                in_root "$use_reference" || { echo "arm64_check: could not put the reference BLAS back" >&2; status=1; } ;;
         debian-openblas) py=/usr/bin/python3
-                [ -e "$ROOT/usr/lib/aarch64-linux-gnu/openblas-pthread/libblas.so.3" ] || continue
-                in_root "update-alternatives --quiet --set $BLAS_ALT /usr/lib/aarch64-linux-gnu/openblas-pthread/libblas.so.3" || { status=1; continue; } ;;
+                [ -e "$ROOT$LIB/openblas-pthread/libblas.so.3" ] || continue
+                in_root "$use_openblas" || { status=1; continue; } ;;
     esac
     say "arm64 ($CPU), NumPy $build: $py"
     in_root "$py -c 'import numpy; print(\"numpy\", numpy.__version__)'; $py -m s2m_embedded.cli info --system" || status=1
@@ -104,5 +109,5 @@ print(f"arm64 against host: max joint difference {np.abs(a - b).max():.3g} m ove
 PY
     in_root "timeout 1800 $py -m pytest -q -rfE -p no:cacheprovider $TESTS 2>&1 | tail -25" || status=1
 done
-in_root "update-alternatives --quiet --set $BLAS_ALT /usr/lib/aarch64-linux-gnu/blas/libblas.so.3" 2>/dev/null || true
+in_root "$use_reference" 2>/dev/null || true
 exit $status
