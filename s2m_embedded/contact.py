@@ -38,7 +38,9 @@ only), flat foot (both) and push-off (toes only) are told apart. From that:
   behind), and a free foot's path is kept continuous instead: its ankle's step, and its toe's against
   the ankle, change by at most `swing_accel` / `toe_accel` a frame, and what the network asks beyond
   that (the planted foot's place against the network's at toe-off, a window seam that throws the
-  network's foot) is carried as an offset and let go over `swing_blend_frames` (`_Continuity`).
+  network's foot) is carried as an offset and let go over `swing_blend_frames` (`_Continuity`). A toe
+  that would go through the floor is still turned up after that (`_toes_above_floor`), and while a
+  lock eases in, the toe's carried offset is let go by the lock's weight.
 
 Everything is causal: a frame's output depends on the frames up to it only, so the live stage
 (`ContactStage.process` per emitted chunk, its state carried across chunks) adds no latency and gives
@@ -256,6 +258,9 @@ class ContactStage:
             raise S2MError(f"ease_frames {self.params.ease_frames}: give at least 1")
         if self.params.swing_blend_frames < 1:
             raise S2MError(f"swing_blend_frames {self.params.swing_blend_frames}: give at least 1")
+        if not (self.params.swing_accel >= 0.0 and self.params.toe_accel >= 0.0):
+            raise S2MError(f"swing_accel {self.params.swing_accel}, toe_accel {self.params.toe_accel}: give 0 or more "
+                           "(metres per frame per frame)")
         self.reference = None if reference is None else np.asarray(reference, np.float64).reshape(2)
         self.floor = floor
         self.scale = scale
@@ -363,7 +368,7 @@ class ContactStage:
         new_rel = _pin_legs(rel, root, active, want, toe_w, ball_anchor, self.geometry)
         self._smooth_free_toes(new_rel, root, lock)
         _toes_above_floor(new_rel, root, float(np.hypot(self.geometry.ball[0], self.geometry.ball[1])))
-        guiding = self.ins is not None and float(np.max(self.ins.weight, initial=0.0)) > 0.0
+        guiding = float(np.max(guided, initial=0.0)) > 0.0  # this chunk's root was guided (live: by the strides so far)
         return _with_contact(motion, root, new_rel, contact, lock, "ins" if guiding else "on")
 
     def _run(self, rel: np.ndarray, heel: np.ndarray, ball: np.ndarray, model_root: np.ndarray,

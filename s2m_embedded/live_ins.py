@@ -1,26 +1,30 @@
 """The insoles' INS as the live contact stage's root guide (`s2m run`).
 
 Offline the INS guide (contact_ins.py) is made from the whole recording. Live, the stage gets each
-window's poses as they are emitted and may wait for nothing, so `LiveIns` keeps the device samples
-of the last `window_s` seconds as they arrive, and before the stage takes a chunk of frames it makes
-the guide's rows for those frames from what it holds up to the chunk's last frame:
+window's poses as they are emitted and may wait for nothing, so `LiveIns` keeps each side's device
+samples of the last 2 x `window_s` seconds (at most `MAX_SAMPLES` of them) as they arrive, and
+before the stage takes a chunk of frames it makes the guide's rows for those frames from what it
+holds up to the chunk's last frame:
 
-- every `every_s` seconds of input the gait report and INS guide of the held samples and frames are
-  made again (`track_from_series`, the offline code on the recent window); in between, the last one
-  is used;
+- every `every_s` seconds of input the gait report and INS guide of the last `window_s` seconds of
+  frames and their samples are made again (`track_from_series`, the offline code on the recent
+  window); in between, the last one is used;
 - a frame that guide covers (both feet within their ZUPT-bounded tracks, strides trusted) takes its
-  step; its last `EDGE_FRAMES` covered frames (the edge of its foot tracks) are left out;
+  step, at most at the guide's own weight there (eased at the edges of its covered runs); its last
+  `EDGE_FRAMES` covered frames (the edge of its foot tracks) are left out;
 - the frames after that (the stride still in the air, whose drift correction needs the next
   stance) take the network's own step scaled by the guide's speed against the network's over its
   last covered second, for at most `horizon_s`: the network sees a walker slow down before a turn
   or a stop at once, where carrying the guide's last steps on overshot the shared walks by 10-13 %
-  and the network's unscaled steps fell short by 11-18 %;
-- the weight ramps in over the guide's `ease_frames` where coverage begins and out over as many
-  frames at the horizon, so the guided root changes its velocity smoothly and never its position;
-  the frames already emitted are never revised.
+  and the network's unscaled steps fell short by 11-18 %; frames inside a hole of the guide's
+  coverage keep the network's step;
+- the weight ramps in over the guide's `ease_frames` at the start of each guided run and out over as
+  many frames at the horizon, so the guided root never changes its position at once; the frames
+  already emitted are never revised.
 
 Each foot's own swing from its INS (`InsTrack.foot_rel`) needs the whole stride and is left out live:
-the live guide moves the root only. A clock gap starts the guide afresh (`reset`).
+the live guide moves the root only. A clock gap starts the guide afresh (`reset`): the samples before
+it lie more than the gap before the next frames and are never taken with them.
 """
 from __future__ import annotations
 
@@ -39,6 +43,10 @@ from .errors import S2MError
 
 EDGE_FRAMES = 3  # a guide's last covered frames, not used
 GAIN_RANGE = (0.5, 3.0)  # the measured speed against the network's, as far as it is believed
+MAX_SAMPLES = 16_000  # per side: 2 x 20 s at 100 Hz, twice over (timestamps spaced closer are not trusted)
+# what the guide's code may raise on input it cannot make sense of: the frames then keep the
+# network's steps (counted in `failures`), the session goes on
+_GUIDE_ERRORS = (S2MError, ValueError, IndexError, FloatingPointError, ZeroDivisionError, np.linalg.LinAlgError)
 
 
 def _smooth(x: float) -> float:
@@ -57,7 +65,8 @@ class LiveIns:
         self.window_s, self.every_s, self.horizon_s = window_s, every_s, horizon_s
         self.params = params or InsParams()
         self._lock = threading.Lock()
-        self._samples: Dict[str, Deque[Tuple[int, np.ndarray]]] = {s: collections.deque() for s in SIDES}
+        self._samples: Dict[str, Deque[Tuple[int, np.ndarray]]] = {
+            s: collections.deque(maxlen=MAX_SAMPLES) for s in SIDES}
         # (session frame, t_s, features, the network's step (x, z))
         self._frames: Deque[Tuple[int, float, np.ndarray, np.ndarray]] = collections.deque()
         self._guide: Optional[Tuple[int, InsTrack]] = None  # (first session frame, guide) made last
@@ -66,9 +75,13 @@ class LiveIns:
         self._run = 0  # frames of the current guided run
         self._gain = 1.0  # the guide's speed against the network's, over its last covered second
         self._root: Optional[np.ndarray] = None  # the network's root (x, z) of the last frame
-        self.track = InsTrack(step=np.zeros((0, 2)), weight=np.zeros(0), distance_m=0.0, strides=0, rejected=0,
-                              yaw_deg={}, agreement={})
+        # the rows so far: views of buffers that double when full (appending stays O(1) per frame)
+        self._step_buf = np.zeros((1024, 2))
+        self._weight_buf = np.zeros(1024)
+        self.track = InsTrack(step=self._step_buf[:0], weight=self._weight_buf[:0], distance_m=0.0, strides=0,
+                              rejected=0, yaw_deg={}, agreement={})
         self.computations = 0
+        self.failures = 0
 
     # ---- input side ---------------------------------------------------------------------------
 
@@ -84,10 +97,9 @@ class LiveIns:
                 q.popleft()
 
     def reset(self) -> None:
-        """A clock gap: nothing before it is integrated with what comes after."""
-        with self._lock:
-            for q in self._samples.values():
-                q.clear()
+        """A clock gap: nothing before it is integrated with what comes after. The samples are kept:
+        those after the gap have already arrived, and those before it lie more than the gap (at
+        least 5 s) before the next frames, out of the span `_make` takes."""
         self._frames.clear()
         self._guide = self._made_at = self._last_covered = self._root = None
         self._run = 0
@@ -121,36 +133,45 @@ class LiveIns:
         for k in range(n):
             f = start + k
             covered = self._covered(f)
+            after = f - self._last_covered if self._last_covered is not None else -1
             if covered is not None:
-                self._run += 1
-                step[k] = covered
-                weight[k] = _smooth(min(1.0, self._run / (ease + 1)))
-                continue
-            after = f - self._last_covered if self._last_covered is not None else horizon + 1
-            if self._run and after <= horizon:
+                s, cap = covered
+            elif 0 < after <= horizon:
                 # past the guide's end: the network's own step, at the speed the guide measured
                 # against the network's over its last second; eased out at the horizon
-                step[k] = self._gain * net[k]
-                weight[k] = _smooth(min(1.0, self._run / (ease + 1), (horizon + 1 - after) / (ease + 1)))
+                s, cap = self._gain * net[k], (horizon + 1 - after) / (ease + 1)
             else:
                 self._run = 0
+                continue
+            self._run += 1
+            step[k] = s
+            weight[k] = _smooth(min(1.0, self._run / (ease + 1), cap))
+        self._append(step, weight)
         tr = self.track
-        tr.step = np.concatenate([tr.step, step])
-        tr.weight = np.concatenate([tr.weight, weight])
         if self._guide is not None:
             g = self._guide[1]
             tr.distance_m, tr.strides, tr.rejected = g.distance_m, g.strides, g.rejected
             tr.yaw_deg, tr.agreement = g.yaw_deg, g.agreement
 
-    def _covered(self, frame: int) -> Optional[np.ndarray]:
-        """The step the last guide gives `frame`, if it covers it."""
-        if self._guide is None:
+    def _append(self, step: np.ndarray, weight: np.ndarray) -> None:
+        n, k = len(self.track.weight), len(weight)
+        if n + k > len(self._weight_buf):
+            size = max(2 * len(self._weight_buf), n + k)
+            self._step_buf = np.concatenate([self._step_buf[:n], np.zeros((size - n, 2))])
+            self._weight_buf = np.concatenate([self._weight_buf[:n], np.zeros(size - n)])
+        self._step_buf[n:n + k] = step
+        self._weight_buf[n:n + k] = weight
+        self.track.step = self._step_buf[:n + k]
+        self.track.weight = self._weight_buf[:n + k]
+
+    def _covered(self, frame: int) -> Optional[Tuple[np.ndarray, float]]:
+        """The step the last guide gives `frame` and the guide's own weight there, if it covers it."""
+        if self._guide is None or self._last_covered is None or frame > self._last_covered:
             return None
         first, g = self._guide
         i = frame - first
-        if 0 <= i < len(g.weight) and g.weight[i] > 0.0 and self._last_covered is not None \
-                and frame <= self._last_covered:
-            return g.step[i]
+        if 0 <= i < len(g.weight) and g.weight[i] > 0.0:
+            return g.step[i], float(g.weight[i])
         return None
 
     def _make(self, t_end: float) -> None:
@@ -175,6 +196,9 @@ class LiveIns:
             g = track_from_series(series, ft, fx, params=self.params)
         except S2MError:
             return  # no gait yet (standing, too short): the frames keep the network's steps
+        except _GUIDE_ERRORS:
+            self.failures += 1
+            return
         self.computations += 1
         covered = np.nonzero(g.weight > 0.0)[0]
         # the guide's last frames stand at the edge of its foot tracks (the last ZUPT, a one-sided

@@ -80,6 +80,16 @@ def test_the_live_guide_walks_the_way_the_insoles_measured(walk) -> None:
     assert np.abs(np.diff(step)).max() < 0.02
 
 
+def test_a_small_hop_is_guided_too(walk) -> None:
+    """With a hop of 6 frames every chunk lies after the guide's last covered frame: the measured
+    speed carries it."""
+    clip, motion, samples = walk
+    live, guide = _live(motion, clip.insole, clip.t, samples, hop=6)
+    truth = _path(clip.joints)
+    assert abs(_path(live.global_joints) - truth) < 0.15 * truth, (_path(live.global_joints), truth)
+    assert guide.track.weight[100:].mean() > 0.7 and guide.failures == 0
+
+
 def test_a_chunk_s_rows_depend_on_nothing_after_it(walk) -> None:
     """Samples that arrived later than a chunk's frames (the input runs ahead of the network) change
     none of its rows, and rows once made are never revised."""
