@@ -407,9 +407,11 @@ def test_live_run_restarts_the_windows_at_a_clock_gap(tiny: Path, tmp_path: Path
             feeder.start()
 
     try:
+        # --contact on: each segment is then what a replay of its frames alone makes (live, `ins`
+        # guides the root by the strides seen so far, which a replay of the frames has not got)
         rc, err, _, _ = measured([*CLI, "run", "--model", str(tiny), "--port", os.ttyname(slave), "-o", str(out),
-                                  "--idle-exit", "2", "--threads", "1", "--steps", "4", "--min-steps", "4"],
-                                 on_line=started)
+                                  "--idle-exit", "2", "--threads", "1", "--steps", "4", "--min-steps", "4",
+                                  "--contact", "on"], on_line=started)
     finally:
         stop.set()
         if feeder.is_alive():
