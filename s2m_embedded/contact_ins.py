@@ -32,7 +32,8 @@ root follows the planted feet, and the path's turns are the INS's heading change
   foot by these where both feet are trusted (`foot_weight`).
 
 `ContactStage` stays causal given the per-frame steps: offline they come from the whole recording
-(`ins_track`); a live stage without them falls back to the network's step.
+(`ins_track`); live, from the strides seen so far (live_ins.py), and where there are none the stage
+falls back to the network's step.
 """
 from __future__ import annotations
 

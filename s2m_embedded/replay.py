@@ -1,7 +1,8 @@
 """Offline reconstruction through the streaming Reconstructor, window by window.
 
 Feeding a sequence one window at a time gives the same numbers as `s2m run` on the same frames
-(with `--contact on`: live, the contact stage has no INS track to guide its root, contact_ins.py),
+(with `--contact on`: live, the INS guides the root by the strides seen so far, live_ins.py, a
+replay by the whole recording),
 and lets a caller publish each window's poses (a ring, a progress bar) as soon as they exist; the
 contact stage runs on each window's poses as they come, as it does live.
 
