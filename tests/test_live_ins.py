@@ -118,7 +118,7 @@ def test_a_clock_gap_starts_the_guide_afresh_and_bad_order_is_refused(walk) -> N
 
 def test_s2m_run_with_the_live_guide_covers_the_distance_walked(tmp_path: Path) -> None:
     """The shared normal walk from a simulated device through `s2m run` (bundled model, defaults):
-    the root path within 15 % of the insoles' own gait report, where `--contact on` stays short."""
+    the root path within 15 % of the insoles' own gait report, and much nearer it than `--contact on`."""
     walk = shared_path("recordings", "opengo_walk_normal.txt")
     from firmware_bridge.gait_report import analyse_recording
 
@@ -139,4 +139,5 @@ def test_s2m_run_with_the_live_guide_covers_the_distance_walked(tmp_path: Path) 
         assert run.returncode == 0, run.stderr
         paths[mode] = _path(np.load(out)["global_joints"])
     assert abs(paths["ins"] - distance) < 0.15 * distance, (paths, distance)
-    assert paths["on"] < 0.8 * distance, (paths, distance)
+    # and it is the guide that does it: the stage alone (the network's steps) is much further off
+    assert abs(paths["ins"] - distance) < 0.5 * abs(paths["on"] - distance), (paths, distance)
