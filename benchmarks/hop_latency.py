@@ -143,7 +143,8 @@ def live_latency(bundle: Path, hop: int, steps: int, seconds: float, work: Path)
     # the first window's W = 100 frames left out, and the last `hop` ones: the session emits them when
     # its input has gone idle (--idle-exit), not when a window falls due
     latency = (in_ring - completed)[100:max(100, len(in_ring) - hop)]
-    summary = [line for line in err.splitlines() if "frame-to-pose latency" in line or "stopped" in line]
+    summary = [line for line in err.splitlines() if any(k in line for k in ("frame-to-pose latency", "stopped",
+                                                                             "caught up"))]
     if len(latency) < 6:
         return {"hop": hop, "steps": steps, "poses": len(seen), "error": err.strip().splitlines()[-3:]}
     third = len(latency) // 3

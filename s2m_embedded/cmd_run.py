@@ -85,6 +85,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-steps", type=int, default=1, metavar="N",
                         help="never lower the sampler steps below N when falling behind (default 1; "
                         "= --steps keeps them fixed)")
+    parser.add_argument("--catch-up", choices=("on", "off"), default="on",
+                        help="on (default): when windows fall behind, the next one emits every frame waiting (up "
+                        "to half a window) instead of its hop, so a slow window leaves no backlog; off: windows "
+                        "always --hop apart, so the poses are those of s2m replay of the same frames")
     parser.add_argument("--latency", type=float, metavar="SECONDS",
                         help="target mean frame-to-pose latency: picks --hop and --steps (those not given) that meet "
                         "it on this machine from a short measurement at start-up, and lets the step governor keep "
@@ -198,14 +202,15 @@ def run(args: argparse.Namespace) -> int:
     max_gap_s = MAX_CLOCK_GAP_S if args.max_gap is None else args.max_gap
     clock = args.clock or ("host" if args.port_right or source_kind(spec) == "i2c" else "device")
     recon = AdaptiveReconstructor(model, steps=args.steps, sampler=args.sampler, w=args.w, seed=args.seed,
-                                  vertical_th=args.vertical_th, hop=args.hop)
+                                  vertical_th=args.vertical_th, hop=args.hop, catch_up=args.catch_up == "on")
     governor = StepGovernor(recon.steps, args.min_steps)
     config: Dict[str, Any] = {
         "command": "s2m run", "version": __version__, "source": spec, "port_right": args.port_right,
         "clock": clock, "record": args.record, "model": str(model_file), "model_name": model.config.get("name"),
         "normalizer_id": model.normalizer.id, "window": model.window, "diffusion_T": model.diffusion_steps,
         "steps": recon.steps, "sampler": args.sampler, "w": args.w, "seed": args.seed,
-        "hop": recon.hop, "latency_target_s": args.latency, "vertical_th": bool(args.vertical_th), "gain": gain,
+        "hop": recon.hop, "catch_up": recon.catch_up, "latency_target_s": args.latency,
+        "vertical_th": bool(args.vertical_th), "gain": gain,
         "calibration_s": calibration_s, "fps": FPS,
         "max_gap_s": max_gap_s, "source_kind": "live",
         # live, the INS guides the root from the strides seen so far (live_ins.py)
@@ -338,6 +343,9 @@ def _summary(printer: Printer, signalled: List[str], reader: InputThread, source
         printer(f"frame-to-pose latency {counters.latency_sum / counters.latency_n:.3f} s mean, "
                 f"{counters.latency_max:.3f} s max over {counters.latency_n} poses (hop {recon.hop}; "
                 f"the first window's {counters.window} frames left out)")
+    if recon.caught_up:
+        printer(f"caught up: {recon.caught_up} of {counters.windows} windows emitted more than the hop of "
+                f"{recon.hop} frames (all that were waiting) after falling behind")
     note = stats.note() if hasattr(stats, "note") else ""  # a network source's bad-input and pace counts
     if note:
         where = source.ports[0] if getattr(source, "ports", None) else "input"

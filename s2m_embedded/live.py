@@ -10,8 +10,11 @@ the budget (never below its minimum; never raised again in the session). `Adapti
 then starts a new Reconstructor with the fewer steps: it is first run on the last W frames
 already published (its output there is discarded, only its root is aligned to the published
 one), so the inpainting chain restarts one window back (never before the current segment's first
-frame: after a clock gap, `new_segment`, nothing reaches back across it). At the minimum steps
-the governor only reports that the latency grows; no frame is ever skipped.
+frame: after a clock gap, `new_segment`, nothing reaches back across it). With a hop below W/2
+a window due while more frames wait emits them all (up to W/2, `catch_up`, sequence.py "Catching
+up"), so a slow window is paid for once rather than by a backlog; at the minimum steps, with
+windows slower than even W/2 frames of input, the governor only reports that the latency grows.
+No frame is ever skipped.
 
 A latency target (`s2m run --latency SECONDS`, the mean frame-to-pose latency of status.py): a
 frame waits on average (h - 1) / 2 frames for its window, then the window's computation, so
@@ -48,10 +51,10 @@ class AdaptiveReconstructor:
     """
 
     def __init__(self, model: Model, *, steps: Optional[int], sampler: str, w: float, seed: int,
-                 vertical_th: bool, hop: Optional[int] = None) -> None:
+                 vertical_th: bool, hop: Optional[int] = None, catch_up: bool = False) -> None:
         self.model = model
         self._options: Dict[str, Any] = {"sampler": sampler, "w": w, "seed": seed, "vertical_th": vertical_th,
-                                         "hop": hop}
+                                         "hop": hop, "catch_up": catch_up}
         self._rec = Reconstructor(model, steps=steps, **self._options)
         self._base = 0  # session frame of the current reconstructor's frame 0
         self._skip_until = 0  # session frames below this were published by an earlier reconstructor
@@ -63,6 +66,7 @@ class AdaptiveReconstructor:
         self.received = 0
         self.emitted = 0
         self.changes: List[Tuple[int, int, int]] = []  # (session frame, old steps, new steps)
+        self._caught_up = 0  # caught-up windows of the reconstructors before the current one
 
     @property
     def steps(self) -> int:
@@ -77,6 +81,15 @@ class AdaptiveReconstructor:
         return self._rec.hop
 
     @property
+    def catch_up(self) -> bool:
+        return self._rec.catch_up
+
+    @property
+    def caught_up(self) -> int:
+        """Windows of the session that emitted more than a hop of frames to catch up."""
+        return self._caught_up + self._rec.caught_up
+
+    @property
     def segment_start(self) -> int:
         """Session frame where the current segment began (0, or the first frame after a clock gap)."""
         return self._segment
@@ -84,6 +97,10 @@ class AdaptiveReconstructor:
     def frames_needed(self) -> int:
         """Frames still to push before the next window runs."""
         return self._rec.frames_needed()
+
+    def frames_usable(self) -> int:
+        """The most frames the next window takes (more than frames_needed() only with catch_up)."""
+        return self._rec.frames_usable()
 
     def new_segment(self) -> Motion:
         """A clock gap before the next frame: the segment so far is finished (its poses returned)
@@ -109,6 +126,7 @@ class AdaptiveReconstructor:
     def set_steps(self, steps: int) -> Motion:
         """Continue with `steps`; returns poses the new reconstructor finished while catching up."""
         old = self.steps
+        self._caught_up += self._rec.caught_up
         self._rec = Reconstructor(self.model, steps=steps, **self._options)
         W = self.window
         E = self.emitted

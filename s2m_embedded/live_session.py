@@ -257,7 +257,7 @@ def run_session(recon: AdaptiveReconstructor, governor: StepGovernor, frames: qu
             if backlog[0][0].flags & FLAG_INPUT_GAP and recon.received > recon.segment_start:
                 # a clock gap: the segment before it ends here (its last window), the next starts afresh
                 publisher.publish(recon.new_segment())
-            n = min(len(backlog), recon.frames_needed())
+            n = min(len(backlog), recon.frames_usable())  # with catch_up: a backlog in one window
             n = next((k for k in range(1, n) if backlog[k][0].flags & FLAG_INPUT_GAP), n)  # one segment a push
             chunk = [backlog.popleft() for _ in range(n)]
             publisher.pending.extend(chunk)

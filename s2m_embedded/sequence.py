@@ -18,6 +18,13 @@ x_t, whatever the hop, so B windows are one batched network call per step (chunk
 windows bound the memory; the previous chunk's last window carries its trajectory to the next).
 `Reconstructor` runs the same windows one at a time as frames arrive.
 
+Catching up. A live session that falls behind holds more than one hop of frames when its next
+window is due. With `catch_up` the next window then emits all of them (at most W/2: the window
+still inpaints its first W - n frames from the one before, as a window of hop n would), so one
+slow window costs one window's delay instead of a backlog that drains at the rate the machine is
+faster than real time. The poses then differ from `reconstruct` with the fixed hop from that
+window on (they are those of a window of the larger hop); without a backlog nothing changes.
+
 Segments. A clock gap in the input (no insole sample for longer than --max-gap: the frames skip
 the time between, the first after it flagged FLAG_INPUT_GAP) ends a segment, and reconstruction
 starts afresh after it, exactly as at the start of a clip: `Reconstructor.new_segment()` finishes
@@ -399,16 +406,20 @@ class Reconstructor:
 
     Gives the same poses as `reconstruct` on the same input, noise and `hop`: a window runs as soon
     as its W frames are in (the first after W frames, each later one `hop` frames after the one
-    before, emitting those `hop` frames); `flush` runs the clip-end window for the frames left over. With `contact`
+    before, emitting those `hop` frames); `flush` runs the clip-end window for the frames left over.
+    With `catch_up`, a push that brings more than the next window needs runs one window emitting
+    them all, up to W/2 (module docstring, "Catching up"). With `contact`
     each window's new poses also go through the causal contact stage (contact.ContactStage, its
     state carried from window to window): no latency beyond the window itself.
     """
 
     def __init__(self, model: Model, *, steps: Optional[int] = None, sampler: str = "ddpm", w: float = 1.0,
                  seed: int = 0, noise: Optional[NoiseSource] = None, vertical_th: bool = False,
-                 contact: bool = False, hop: Optional[int] = None) -> None:
+                 contact: bool = False, hop: Optional[int] = None, catch_up: bool = False) -> None:
         self.model = model
         self.hop = check_hop(hop, model.window)
+        self.catch_up = bool(catch_up)
+        self.caught_up = 0  # windows that emitted more than `hop` frames to catch up
         self.vertical_th = vertical_th
         self._contact = None
         if contact:
@@ -442,6 +453,12 @@ class Reconstructor:
         start = self._segment if self._segment_windows == 0 else self._emitted + self.hop - W
         return max(1, start + W - self._received)
 
+    def frames_usable(self) -> int:
+        """The most frames a push can bring that the next window uses all of: frames_needed(), and
+        with catch_up, once the segment's first window has run, up to W/2 - hop more."""
+        extra = self.model.window // 2 - self.hop if self.catch_up and self._segment_windows else 0
+        return self.frames_needed() + extra
+
     def new_segment(self) -> Motion:
         """A clock gap: finish the current segment (its clip-end window, or one padded window when it
         is shorter than W) and start the next afresh, as at the start of a clip (module docstring).
@@ -474,10 +491,12 @@ class Reconstructor:
         out = []
         while True:
             first = self._segment_windows == 0
-            start = self._segment if first else self._emitted + hop - W
+            h = min(W // 2, max(hop, self._received - self._emitted)) if self.catch_up else hop
+            start = self._segment if first else self._emitted + h - W
             if self._received < start + W:
                 break
-            overlap = 0 if first else W - hop
+            overlap = 0 if first else W - h
+            self.caught_up += int(not first and h > hop)
             out.append(self._run(WindowPlan(self._segment_windows, start, overlap)))
         return self._join(out)
 

@@ -129,6 +129,39 @@ def test_a_window_emits_hop_frames_as_soon_as_they_are_in(small) -> None:
     assert (out.start, len(out)) == (14, 6)
 
 
+def test_catching_up_runs_one_window_for_the_backlog(small) -> None:
+    _, manifest, _, model = small
+    W, F = 12, 48  # (F - W) a multiple of W/2: no clip-end window
+    raw = _raw(manifest, F, seed=5)
+    # frames a hop at a time: no backlog, so catching up changes nothing
+    rec = Reconstructor(model, steps=3, seed=1, hop=2, catch_up=True)
+    steady = Motion.concat([rec.push(raw[:W])] + [rec.push(raw[i:i + 2]) for i in range(W, F, 2)])
+    assert rec.caught_up == 0
+    assert _rel(steady.global_joints, reconstruct(model, raw, steps=3, seed=1, hop=2).global_joints) <= SEQ_TOL
+    # half a window waiting each time: each window emits all of it, as windows W/2 apart would
+    rec = Reconstructor(model, steps=3, seed=1, hop=2, catch_up=True)
+    assert rec.frames_usable() == W
+    parts = [rec.push(raw[:W])]
+    assert rec.frames_needed() == 2 and rec.frames_usable() == W // 2
+    for i in range(W, F, W // 2):
+        parts.append(rec.push(raw[i:i + W // 2]))
+        assert len(parts[-1]) == W // 2
+    assert rec.caught_up == (F - W) // (W // 2)
+    caught = Motion.concat(parts)
+    assert _rel(caught.global_joints, reconstruct(model, raw, steps=3, seed=1, hop=W // 2).global_joints) <= SEQ_TOL
+    # without catch_up the same pushes keep the hop: several windows of 2 frames each
+    rec = Reconstructor(model, steps=3, seed=1, hop=2)
+    assert rec.frames_usable() == W
+    kept = Motion.concat([rec.push(raw[:W])] + [rec.push(raw[i:i + W // 2]) for i in range(W, F, W // 2)])
+    assert rec.caught_up == 0 and _rel(kept.global_joints, steady.global_joints) <= SEQ_TOL
+    # a backlog of 3 frames at hop 2: one window of 3, the next back at the hop
+    rec = AdaptiveReconstructor(model, steps=3, sampler="ddpm", w=1.0, seed=1, vertical_th=False, hop=2,
+                                catch_up=True)
+    rec.push(raw[:W])
+    assert len(rec.push(raw[W:W + 3])) == 3 and rec.caught_up == 1 and rec.frames_needed() == 2
+    assert len(rec.push(raw[W + 3:W + 5])) == 2 and rec.caught_up == 1
+
+
 def test_replay_hop_option(small, tmp_path: Path) -> None:
     path, manifest, _, model = small
     raw = _raw(manifest, 40, seed=3)
@@ -197,10 +230,12 @@ def test_run_with_a_hop_replays_to_the_same_poses(small, tmp_path: Path) -> None
     sim, device = _simulate(6, speed=1)
     record, live = tmp_path / "session.txt", tmp_path / "live.npz"
     try:
-        # --contact on: the replay below makes the same poses (live, `ins` guides the root by the strides
-        # seen so far, a replay by the whole recording)
+        # --contact on and --catch-up off: the replay below makes the same poses (live, `ins` guides the
+        # root by the strides seen so far, a replay by the whole recording; a live window that catches
+        # up emits more than the hop)
         run = subprocess.run([*CLI, "run", "--model", str(path), "--port", device, "--steps", "2", "--min-steps", "2",
-                              "--hop", "2", "--idle-exit", "1.5", "--contact", "on", "--record", str(record),
+                              "--hop", "2", "--catch-up", "off", "--idle-exit", "1.5", "--contact", "on",
+                              "--record", str(record),
                               "-o", str(live)],
                              capture_output=True, text=True, timeout=120)
     finally:

@@ -212,6 +212,31 @@ def test_falling_behind_lowers_the_steps_and_sigint_stops_cleanly(bundles: dict,
     assert step[seams - 1].max() < 3 * np.median(step) + 1e-3  # the root does not jump at a seam
 
 
+@pytest.mark.parametrize("catch_up", ["on", "off"])
+def test_behind_at_fixed_steps_a_small_hop_catches_up(bundles: dict, walk: Path, tmp_path: Path,
+                                                       catch_up: str) -> None:
+    sim, device = simulate(walk, speed=20)  # a hop of 2 frames every 3 ms: no window is that fast
+    out = tmp_path / "caught.npz"
+    run = Proc([*CLI, "run", "--model", str(bundles[64]), "--port", device, "--steps", "16", "--min-steps", "16",
+                "--hop", "2", "--catch-up", catch_up, "--contact", "off", "--duration", "4", "-o", str(out)])
+    try:
+        assert run.finish(timeout=60) == 0, run.stderr
+    finally:
+        sim.kill()
+        run.kill()
+    text = run.stderr
+    windows = int(re.search(r"poses \([0-9.]+ s\), (\d+) windows", text).group(1))
+    npz = np.load(out)
+    frames = len(npz["global_joints"])
+    np.testing.assert_allclose(np.diff(npz["t"]), 1 / 30, atol=1e-6)  # every frame still there
+    regular = (frames - 20) // 2  # windows of 2 frames after the first 20
+    if catch_up == "on":
+        caught = int(re.search(r"caught up: (\d+) of (\d+) windows", text).group(1))
+        assert 0 < caught <= windows < regular / 2, text  # most windows took the backlog at once
+    else:
+        assert "caught up" not in text and windows >= regular, text
+
+
 def test_user_errors_are_one_line_with_exit_2(bundles: dict, tmp_path: Path) -> None:
     def run(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run([*CLI, "run", *args], capture_output=True, text=True, timeout=60)
