@@ -41,6 +41,7 @@ from s2m_embedded.inputs import load_input
 from s2m_embedded.insole_gait import load_series
 from s2m_embedded.metrics import compute_metrics
 from s2m_embedded.model import Model, load_model
+from s2m_embedded.seams import DEFAULT_SEAM_BLEND
 from s2m_embedded.sequence import Motion, reconstruct
 
 SKATE_SYNTH_CM_S = 2.0
@@ -74,7 +75,8 @@ def path_figures(joints: np.ndarray) -> Dict[str, float]:
             "net_m": float(np.linalg.norm(xz[-1] - xz[0]))}
 
 
-def clip_row(model: Model, seed: int, seconds: float, steps: int, rounds: int, demo_walk: bool) -> Dict[str, object]:
+def clip_row(model: Model, seed: int, seconds: float, steps: int, rounds: int, demo_walk: bool,
+             seam: int = DEFAULT_SEAM_BLEND) -> Dict[str, object]:
     clip = held_out_clip(seconds, seed, demo_segments(seconds) if demo_walk else None, window=model.window)
     truth = clip.joints
     recon_s: List[float] = []
@@ -82,7 +84,7 @@ def clip_row(model: Model, seed: int, seconds: float, steps: int, rounds: int, d
     raw = out = None
     for _ in range(rounds):  # interleaved: the machine's load hits both alike
         t0 = time.perf_counter()
-        raw = reconstruct(model, clip.insole, steps=steps, seed=seed)
+        raw = reconstruct(model, clip.insole, steps=steps, seed=seed, seam=seam)
         recon_s.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         out = contact.apply_contact(raw, clip.insole)
@@ -108,10 +110,10 @@ def clip_row(model: Model, seed: int, seconds: float, steps: int, rounds: int, d
     return row
 
 
-def real_row(model: Model, path: Path, steps: int) -> Dict[str, object]:
+def real_row(model: Model, path: Path, steps: int, seam: int = DEFAULT_SEAM_BLEND) -> Dict[str, object]:
     data = load_input(path)
     insole = data.frames.features
-    raw = reconstruct(model, insole, steps=steps, seed=0)
+    raw = reconstruct(model, insole, steps=steps, seed=0, seam=seam)
     report = analyse(load_series(path))  # the insoles' own gait report: distance and INS tracks
     track = ins_track(report, data.frames.t_s, insole)
     row: Dict[str, object] = {"file": path.name, "frames": len(insole), "seconds": len(insole) / 30.0,
@@ -210,6 +212,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--recordings", default=str(Path(__file__).resolve().parents[2] / "shared" / "recordings"),
                    help="folder of OpenGo .txt walks (default ../shared/recordings)")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--seam-blend", type=int, default=DEFAULT_SEAM_BLEND, metavar="FRAMES",
+                   help=f"the network's output as the command line makes it (default {DEFAULT_SEAM_BLEND}; 0: the "
+                   "authors' windows, seams.py)")
     p.add_argument("--json", help="also write the results here")
     args = p.parse_args(argv)
     model = load_model(args.model, threads=args.threads)
@@ -217,7 +222,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     clips = []
     seeds = [1] + list(range(args.first_seed, args.first_seed + max(0, args.clips - 1)))
     for i, seed in enumerate(seeds[: max(1, args.clips)]):
-        row = clip_row(model, seed, args.seconds, args.steps, max(1, args.rounds), demo_walk=(i == 0))
+        row = clip_row(model, seed, args.seconds, args.steps, max(1, args.rounds), demo_walk=(i == 0),
+                       seam=args.seam_blend)
         clips.append(row)
         print(f"  seed {seed} ({row['walk']}): raw {fmt(row['raw'], ('skate', 'MPJPE_legs', 'MRPE', 'jump'))} | "
               f"stage {fmt(row['stage'], ('skate', 'MPJPE_legs', 'MRPE', 'jump'))} | "
@@ -228,7 +234,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for path in sorted(folder.glob("*.txt")) if folder.is_dir() else []:
         if path.name.startswith("LICENSE"):
             continue
-        reals.append(real_row(model, path, args.steps))
+        reals.append(real_row(model, path, args.steps, args.seam_blend))
         print(f"  {path.name}: raw {fmt(reals[-1]['raw'], ('skate', 'path_m'))} | stage "
               f"{fmt(reals[-1]['stage'], ('skate', 'path_m'))} | ins {fmt(reals[-1]['ins'], ('skate', 'path_m'))} | "
               f"insoles {reals[-1]['insoles_m']:.2f} m", flush=True)

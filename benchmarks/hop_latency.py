@@ -46,6 +46,7 @@ from s2m_embedded.metrics import compute_metrics
 from s2m_embedded.model import Model, load_model
 from s2m_embedded.random_bundle import AUTHORS_CONFIG, random_bundle
 from s2m_embedded.ring import PoseReader
+from s2m_embedded.seams import DEFAULT_SEAM_BLEND
 from s2m_embedded.sequence import Motion, Reconstructor, reconstruct
 
 CLI = [sys.executable, "-m", "s2m_embedded.cli"]
@@ -171,7 +172,7 @@ def staged(motion: Motion, insole: np.ndarray, W: int, hop: int) -> Motion:
 
 
 def quality(model: Model, hops: Sequence[int], steps: Sequence[int], clips: int, seconds: float,
-            first_seed: int) -> Dict[str, Dict[str, float]]:
+            first_seed: int, seam: int = DEFAULT_SEAM_BLEND) -> Dict[str, Dict[str, float]]:
     rows: Dict[str, Dict[str, float]] = {}
     for seed in range(first_seed, first_seed + clips):
         clip = held_out_clip(seconds, seed, window=model.window)
@@ -179,14 +180,15 @@ def quality(model: Model, hops: Sequence[int], steps: Sequence[int], clips: int,
         for s in steps:
             for h in hops:
                 t0 = time.perf_counter()
-                motion = reconstruct(model, clip.insole, steps=s, seed=seed, hop=h)
+                motion = reconstruct(model, clip.insole, steps=s, seed=seed, hop=h, seam=seam)
                 took = time.perf_counter() - t0
                 m = compute_metrics(motion.global_joints, truth, clip.fps)
+                stage = staged(motion, clip.insole, model.window, h)
                 row = {"MPJPE_legs": m["MPJPE_legs"], "MPJVE_legs": m["MPJVE_legs"],
                        "jitter": jitter(motion.global_joints), "jitter_truth": jitter(truth),
+                       "jitter_stage": jitter(stage.global_joints),
                        "skate_raw": skate(motion.global_joints, clip.insole, clip.fps),
-                       "skate_stage": skate(staged(motion, clip.insole, model.window, h).global_joints, clip.insole,
-                                            clip.fps),
+                       "skate_stage": skate(stage.global_joints, clip.insole, clip.fps),
                        "skate_truth": skate(truth, clip.insole, clip.fps), "seconds": took}
                 acc = rows.setdefault(f"{h}:{s}", {"hop": h, "steps": s, "n": 0})
                 for k, v in row.items():
@@ -200,6 +202,7 @@ def quality(model: Model, hops: Sequence[int], steps: Sequence[int], clips: int,
             if k not in ("hop", "steps"):
                 acc[k] /= n
         acc["jitter_ratio"] = acc["jitter"] / acc["jitter_truth"]
+        acc["jitter_stage_ratio"] = acc["jitter_stage"] / acc["jitter_truth"]
     return rows
 
 
@@ -210,7 +213,8 @@ def report(results: Dict[str, Dict[str, Dict[str, float]]], half: int) -> List[s
     comp, lat, qual = results.get("compute", {}), results.get("latency", {}), results.get("quality", {})
     keys = sorted(set(comp) | set(lat) | set(qual), key=lambda k: (-int(k.split(":")[1]), -int(k.split(":")[0])))
     lines.append("| hop | steps | window s | compute s per s of input (x hop 50) | latency mean / max s "
-                 "| latency first / last third s | MPJPE_legs cm (vs hop 50) | MPJVE_legs cm/s | jitter x truth "
+                 "| latency first / last third s | MPJPE_legs cm (vs hop 50) | MPJVE_legs cm/s "
+                 "| jitter x truth, raw / staged "
                  "| skate raw / staged cm/s |")
     lines.append("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for k in keys:
@@ -226,7 +230,7 @@ def report(results: Dict[str, Dict[str, Dict[str, float]]], half: int) -> List[s
         cells.append(f"{L['first_third_mean_s']:.2f} / {L['last_third_mean_s']:.2f}" if ok else "")
         cells.append(f"{q['MPJPE_legs']:.2f} ({q['MPJPE_legs'] - base_q['MPJPE_legs']:+.2f})" if q and base_q else "")
         cells.append(f"{q['MPJVE_legs']:.1f}" if q else "")
-        cells.append(f"{q['jitter_ratio']:.2f}" if q else "")
+        cells.append(f"{q['jitter_ratio']:.2f} / {q['jitter_stage_ratio']:.2f}" if q else "")
         cells.append(f"{q['skate_raw']:.1f} / {q['skate_stage']:.1f}" if q else "")
         lines.append("| " + " | ".join(cells) + " |")
     for L in lat.values():
@@ -264,6 +268,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--quality-steps", type=int, nargs="+", default=None,
                    help="quality: step counts (default --steps)")
     p.add_argument("--model", default=str(default_model_path()), help="quality: bundle (default the demo model)")
+    p.add_argument("--seam-blend", type=int, default=DEFAULT_SEAM_BLEND, metavar="FRAMES",
+                   help=f"quality: window seams blended as the command line does (default {DEFAULT_SEAM_BLEND}; "
+                   "0: off)")
     p.add_argument("--json", help="also write the results here")
     args = p.parse_args(argv)
     started = time.perf_counter()
@@ -285,10 +292,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if "quality" in args.parts:
             model = load_model(args.model)
             results["quality"] = quality(model, args.hops, args.quality_steps or args.steps, args.clips,
-                                         args.clip_seconds, args.first_seed)
+                                         args.clip_seconds, args.first_seed, args.seam_blend)
     lines = report(results, AUTHORS_CONFIG["input_T"] // 2)
     print("\n".join(lines))
-    print(f"({time.perf_counter() - started:.0f} s; figures from a machine shared with other work)")
+    print(f"({time.perf_counter() - started:.0f} s; load average at the end "
+          f"{' / '.join(f'{v:.2f}' for v in os.getloadavg())} over 1 / 5 / 15 min)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"results": results, "summary": lines}, f, indent=1)

@@ -46,6 +46,7 @@ from s2m_embedded.demo import default_model_path  # noqa: E402
 from s2m_embedded.inputs import load_input  # noqa: E402
 from s2m_embedded.insole_gait import load_series  # noqa: E402
 from s2m_embedded.model import Model, load_model  # noqa: E402
+from s2m_embedded.seams import DEFAULT_SEAM_BLEND  # noqa: E402
 from s2m_embedded.sequence import reconstruct  # noqa: E402
 
 FPS = 30.0
@@ -109,7 +110,8 @@ def pace_of(path: Path) -> Optional[str]:
     return next((p for p in PACES if p in name), None)
 
 
-def recording_row(models: Dict[str, Model], path: Path, steps: int, seeds: Sequence[int]) -> Dict[str, object]:
+def recording_row(models: Dict[str, Model], path: Path, steps: int, seeds: Sequence[int],
+                  seam: int = DEFAULT_SEAM_BLEND) -> Dict[str, object]:
     data = load_input(path)
     insole = data.frames.features
     report = analyse(load_series(path))
@@ -120,7 +122,7 @@ def recording_row(models: Dict[str, Model], path: Path, steps: int, seeds: Seque
     for label, model in models.items():
         per: Dict[str, List[Dict[str, float]]] = {"raw": [], "stage": [], "stage+ins": []}
         for seed in seeds:
-            raw = reconstruct(model, insole, steps=steps, seed=seed)
+            raw = reconstruct(model, insole, steps=steps, seed=seed, seam=seam)
             staged = contact.apply_contact(raw, insole)
             fused = contact.apply_contact(raw, insole, ins=ins)
             for name, m in (("raw", raw), ("stage", staged), ("stage+ins", fused)):
@@ -178,6 +180,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     p.add_argument("--threads", type=int)
+    p.add_argument("--seam-blend", type=int, default=DEFAULT_SEAM_BLEND, metavar="FRAMES",
+                   help=f"window seams blended as the command line does (default {DEFAULT_SEAM_BLEND}; 0: off)")
     p.add_argument("--json")
     args = p.parse_args(argv)
     files = [f for f in sorted(Path(args.recordings).glob("*.txt")) if not f.name.startswith("LICENSE")]
@@ -187,7 +191,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     models = {"model": load_model(args.model, threads=args.threads)}
     if args.baseline:
         models["baseline"] = load_model(args.baseline, threads=args.threads)
-    rows = [recording_row(models, f, args.steps, args.seeds) for f in files]
+    rows = [recording_row(models, f, args.steps, args.seeds, args.seam_blend) for f in files]
     lines = summarize(rows, list(models))
     print("\n".join(lines))
     if args.json:

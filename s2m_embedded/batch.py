@@ -151,7 +151,7 @@ def replay_recording(model: Any, model_file: Path, source: Path, outputs: Sequen
 
     t0 = time.monotonic()
     data = load_input(source, options.get("gain"), options.get("calibration"), options.get("max_gap"))
-    sampling = argparse.Namespace(**{k: options.get(k) for k in ("steps", "sampler", "w", "seed", "hop")},
+    sampling = argparse.Namespace(**{k: options.get(k) for k in ("steps", "sampler", "w", "seed", "hop", "seam_blend")},
                                   vertical_th=bool(options.get("vertical_th")), contact=options.get("contact", "ins"))
     result = replay_input(model, model_file, data, sampling, list(outputs), command="s2m batch", source=source,
                           skeleton=options.get("skeleton"))

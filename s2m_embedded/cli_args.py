@@ -19,6 +19,8 @@ from .kernels import check_threads
 from .model import Model
 from .outputs import check_outputs
 from .scheduler import SAMPLERS
+from .seams import DEFAULT_SEAM_BLEND
+from .sequence import MAX_SEAM
 
 DEFAULT_RING_CAPACITY = 1024  # 34 s of poses at 30 Hz
 
@@ -44,7 +46,21 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frames between windows, 1..W/2: each window inpaints its first W - H frames from the "
                         "one before and emits its last H (default W/2 = 50, the authors'; a --record file's own "
                         "hop). Smaller: poses sooner after their insole frames, W/H windows of work per W frames")
+    add_seam_argument(parser)
     add_contact_argument(parser)
+
+
+def add_seam_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seam-blend", type=int, metavar="FRAMES",
+                        help="each window's first poses continue from the last pose emitted before them, the "
+                        f"difference let go over FRAMES frames (default {DEFAULT_SEAM_BLEND}; a --record file's own; "
+                        "0: the windows as the network makes them, the authors' output)")
+
+
+def check_seam_blend(frames: int) -> int:
+    if not 0 <= frames <= MAX_SEAM:
+        raise S2MError(f"--seam-blend {frames}: give 0 (off: the authors' windows) to {MAX_SEAM} frames")
+    return frames
 
 
 def add_output_arguments(parser: argparse.ArgumentParser) -> None:
@@ -93,15 +109,17 @@ def model_path(arg: Optional[str], recorded: Optional[str] = None) -> Path:
 
 
 def resolve_sampling(args: argparse.Namespace, model: Model, header: Optional[Dict[str, str]] = None) -> None:
-    """Fill --sampler/--w/--seed/--steps/--hop left unset: from a session's header (so a replay repeats
-    the live run), else the model bundle's recommended steps and sampler (bundle.recommended_sampling),
-    guidance 1, seed 0 and hop W/2; then check them against the model."""
+    """Fill --sampler/--w/--seed/--steps/--hop/--seam-blend left unset: from a session's header (so a
+    replay repeats the live run), else the model bundle's recommended steps and sampler
+    (bundle.recommended_sampling), guidance 1, seed 0, hop W/2 and the default seam blend (0 for a
+    session recorded without the key: its windows were not blended); then check them against the model."""
     header = header or {}
+    seam_default = 0 if "Steps" in header and "Seam-blend" not in header else DEFAULT_SEAM_BLEND
     defaults = {"sampler": ("Sampler", str, model.default_sampler), "w": ("Guidance", float, 1.0),
                 "seed": ("Seed", int, 0), "steps": ("Steps", int, model.default_steps),
-                "hop": ("Hop", int, model.window // 2)}
+                "hop": ("Hop", int, model.window // 2), "seam_blend": ("Seam-blend", int, seam_default)}
     for name, (key, kind, default) in defaults.items():
-        if getattr(args, name) is not None:
+        if getattr(args, name, None) is not None:
             continue
         value: Any = default
         if key in header:
@@ -124,6 +142,8 @@ def check_sampling_args(args: argparse.Namespace, model: Model) -> None:
     hop = getattr(args, "hop", None)
     if hop is not None and not 1 <= hop <= W // 2:
         raise S2MError(f"--hop {hop}: this model's window is {W} frames; give 1..{W // 2} (frames between windows)")
+    if getattr(args, "seam_blend", None) is not None:
+        check_seam_blend(args.seam_blend)
     if not (math.isfinite(args.w) and args.w >= 0):
         raise S2MError(f"--w {args.w}: give a guidance weight >= 0 (1 = conditioned only)")
 

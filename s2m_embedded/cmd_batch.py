@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
         raise S2MError(f"-o {outdir}: is a file; give a folder")
     options = {"steps": args.steps, "sampler": args.sampler, "w": args.w, "seed": args.seed,
                "vertical_th": bool(args.vertical_th), "contact": args.contact, "gain": args.gain,
-               "calibration": args.calibration, "hop": args.hop, "max_gap": args.max_gap,
+               "calibration": args.calibration, "hop": args.hop, "seam_blend": args.seam_blend, "max_gap": args.max_gap,
                "skeleton": str(Path(args.skeleton).resolve()) if args.skeleton else None}
     cfg = BatchConfig(outdir=outdir, model=model, options=options, formats=list(dict.fromkeys(args.format or ["npz"])),
                       jobs=args.jobs, scheduler=args.scheduler, compare=compare, quiet=args.quiet, force=args.force)

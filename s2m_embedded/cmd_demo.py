@@ -17,10 +17,12 @@ import argparse
 import sys
 from typing import TextIO
 
+from .cli_args import add_seam_argument, check_seam_blend
 from .contact import add_contact_argument, format_consistency
 from .demo import DEFAULT_SECONDS, DEFAULT_SEED, DEFAULT_STEPS, DemoResult, run_demo, segment_summary
 from .kernels import check_threads
 from .metrics import format_metrics
+from .seams import DEFAULT_SEAM_BLEND
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,6 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", metavar="BUNDLE", help="another .s2m.npz bundle (default: the bundled demo model)")
     parser.add_argument("--threads", type=int, default=None,
                         help="compute cores (default: $S2M_THREADS, else one or all, whichever is measured faster)")
+    add_seam_argument(parser)
     add_contact_argument(parser)
 
 
@@ -65,7 +68,8 @@ def report(result: DemoResult, out: TextIO) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.threads is not None:
         check_threads(args.threads)
+    seam = DEFAULT_SEAM_BLEND if args.seam_blend is None else check_seam_blend(args.seam_blend)
     result = run_demo(args.out, steps=args.steps, seconds=args.seconds, seed=args.seed, model_path=args.model,
-                      threads=args.threads, contact=args.contact)
+                      threads=args.threads, contact=args.contact, seam=seam)
     report(result, sys.stdout)
     return 0

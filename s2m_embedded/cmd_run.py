@@ -171,7 +171,8 @@ def _meta(args: argparse.Namespace, spec: str, model_file: Path, steps: int, clo
             "Source": spec, "Clock": clock, "Gain": repr(gain), "Calibration": repr(calibration_s),
             "Max gap": repr(max_gap_s),
             "Model": str(model_file), "Steps": str(steps),
-            "Sampler": args.sampler, "Seed": str(args.seed), "Guidance": repr(args.w), "Hop": str(args.hop)}
+            "Sampler": args.sampler, "Seed": str(args.seed), "Guidance": repr(args.w), "Hop": str(args.hop),
+            "Seam-blend": str(args.seam_blend)}
     if source_kind(spec) == "serial":
         meta["Port"] = spec
     if args.port_right:
@@ -202,14 +203,15 @@ def run(args: argparse.Namespace) -> int:
     max_gap_s = MAX_CLOCK_GAP_S if args.max_gap is None else args.max_gap
     clock = args.clock or ("host" if args.port_right or source_kind(spec) == "i2c" else "device")
     recon = AdaptiveReconstructor(model, steps=args.steps, sampler=args.sampler, w=args.w, seed=args.seed,
-                                  vertical_th=args.vertical_th, hop=args.hop, catch_up=args.catch_up == "on")
+                                  vertical_th=args.vertical_th, hop=args.hop, catch_up=args.catch_up == "on",
+                                  seam=args.seam_blend)
     governor = StepGovernor(recon.steps, args.min_steps)
     config: Dict[str, Any] = {
         "command": "s2m run", "version": __version__, "source": spec, "port_right": args.port_right,
         "clock": clock, "record": args.record, "model": str(model_file), "model_name": model.config.get("name"),
         "normalizer_id": model.normalizer.id, "window": model.window, "diffusion_T": model.diffusion_steps,
         "steps": recon.steps, "sampler": args.sampler, "w": args.w, "seed": args.seed,
-        "hop": recon.hop, "catch_up": recon.catch_up, "latency_target_s": args.latency,
+        "hop": recon.hop, "seam_blend": recon.seam, "catch_up": recon.catch_up, "latency_target_s": args.latency,
         "vertical_th": bool(args.vertical_th), "gain": gain,
         "calibration_s": calibration_s, "fps": FPS,
         "max_gap_s": max_gap_s, "source_kind": "live",

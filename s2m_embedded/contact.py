@@ -25,9 +25,10 @@ only), flat foot (both) and push-off (toes only) are told apart. From that:
   measured body steps instead of the Motion's, blended by the INS's eased weight; where its weight
   is 0 the stage is exactly the one without it.
 - swinging feet from the insoles' INS (`InsTrack.foot_rel`, offline only): where each foot's own INS
-  is trusted, an unlocked foot's ankle is where the root, the network's mean ankle spacing and the
-  INS's place of that foot against the body put it (at least as high as the INS lifts it), so it
-  swings as far and as fast as the measured foot; its new anchors are placed where that lands it. The
+  is trusted, an unlocked foot's ankle goes `ins_swing_share` of the way from the network's place to
+  where the root, the network's mean ankle spacing and the INS's place of that foot against the body
+  put it (at least as high as the INS lifts it), so it swings nearer as far and as fast as the
+  measured foot; its new anchors are placed where that lands it. The
   offset between where a planted foot stood and where its INS puts it is carried into the swing and
   let go over it (`off_decay` a frame), so the foot leaves the floor without a jump.
 - legs: the locked ankle is moved onto its target by analytic two-bone IK (hip-knee-ankle, the knee
@@ -100,6 +101,11 @@ class ContactParams:
     # also keeps a planted leg that cannot reach its anchor from dragging the body back
     ins_root_hold: float = 0.4
     root_trust: float = 1.0  # each new anchor moves this share of the way to the model's root path
+    # the share of the way a swinging foot goes from the network's place to its own INS's (where that
+    # is trusted): on the demo model's held-out clips the whole way put the leg joints 0.5 cm further
+    # from the truth than the network's (the INS places the foot against the mean of both feet, not
+    # against the pelvis), half of it 0.1 cm, while the real walks' swing speed went from 205 to 194 cm/s
+    ins_swing_share: float = 0.5
     percentile: float = 95.0  # the reference force: this percentile of a foot's total force
     history_frames: int = 1800  # live: reference forces from at most this many recent frames
 
@@ -258,6 +264,8 @@ class ContactStage:
             raise S2MError(f"ease_frames {self.params.ease_frames}: give at least 1")
         if self.params.swing_blend_frames < 1:
             raise S2MError(f"swing_blend_frames {self.params.swing_blend_frames}: give at least 1")
+        if not 0.0 <= self.params.ins_swing_share <= 1.0:
+            raise S2MError(f"ins_swing_share {self.params.ins_swing_share}: give a share of 0..1")
         if not (self.params.swing_accel >= 0.0 and self.params.toe_accel >= 0.0):
             raise S2MError(f"swing_accel {self.params.swing_accel}, toe_accel {self.params.toe_accel}: give 0 or more "
                            "(metres per frame per frame)")
@@ -409,6 +417,7 @@ class ContactStage:
         feet = self._feet
         ankle_clear = clearances(float(self.scale))[0] if swing is not None else 0.0
         sw_step, sw_height, sw_weight = swing if swing is not None else (None, None, None)
+        ins_share = p.ins_swing_share
         spacing_rate = 1.0 / 30.0
         off_decay = 0.8
         for f in range(n):
@@ -441,7 +450,7 @@ class ContactStage:
             pull = (pull_x, 0.0, pull_z)
             a_now = [[prov[i] + ankles[k][f][i] + pull[i] for i in range(3)] for k in range(2)]
             # where each foot's own INS puts its ankle (x, z), and how much that counts
-            gw = [0.0, 0.0] if sw_weight is None else sw_weight[f]
+            gw = [0.0, 0.0] if sw_weight is None else [ins_share * sw_weight[f][0], ins_share * sw_weight[f][1]]
             sw = [[0.0, 0.0], [0.0, 0.0]]
             ins_at: List[Optional[List[float]]] = [None, None]
             for k in range(2):

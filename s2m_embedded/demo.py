@@ -31,6 +31,7 @@ from .floor import FloorPlacement
 from .metrics import compute_metrics, mpjpe, mpjpe_legs
 from .model import Model, load_model
 from .outputs import npz_arrays
+from .seams import DEFAULT_SEAM_BLEND
 from .sequence import Motion, reconstruct
 
 DEMO_BUNDLE = "demo.s2m.npz"
@@ -125,11 +126,12 @@ class DemoResult:
 
 
 def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: Optional[int] = None, seed: int = 0,
-             sampler: Optional[str] = None, contact: Union[bool, str] = False) -> DemoResult:
+             sampler: Optional[str] = None, contact: Union[bool, str] = False, seam: int = 0) -> DemoResult:
     """Reconstruct `clip` from its insole readings and score it against its ground truth (steps and
     sampler: the bundle's recommended ones unless given). With `contact` (True or "on"; "ins": its
     root guided by the insoles' INS on the clip's sample stream, contact_ins.py) the contact stage
-    plants the feet (contact.apply_contact) and the raw output is scored too."""
+    plants the feet (contact.apply_contact) and the raw output is scored too. `seam`: frames over
+    which window seams are blended (seams.py; 0, the network's windows as they are)."""
     mode = ("on" if contact else "off") if isinstance(contact, bool) else contact
     steps = model.default_steps if steps is None else steps
     sampler = model.default_sampler if sampler is None else sampler
@@ -137,7 +139,7 @@ def evaluate(model: Model, clip: synthetic.SyntheticClip, *, steps: Optional[int
         raise S2MError(f"--steps {steps}: use 1..{model.diffusion_steps} respaced steps "
                        f"({model.diffusion_steps} is the authors' full chain)")
     started = time.perf_counter()
-    motion = reconstruct(model, clip.insole, steps=steps, sampler=sampler, seed=seed)
+    motion = reconstruct(model, clip.insole, steps=steps, sampler=sampler, seed=seed, seam=seam)
     took = time.perf_counter() - started
     truth = clip.joints
     base = mean_pose_baseline(model, truth)
@@ -213,11 +215,12 @@ def segment_summary(clip: synthetic.SyntheticClip) -> str:
 
 def run_demo(out_dir: PathLike = "s2m-demo", *, steps: Optional[int] = None, seconds: float = DEFAULT_SECONDS,
              seed: int = DEFAULT_SEED, model_path: Optional[PathLike] = None,
-             threads: Optional[int] = None, contact: Union[bool, str] = True) -> DemoResult:
+             threads: Optional[int] = None, contact: Union[bool, str] = True,
+             seam: int = DEFAULT_SEAM_BLEND) -> DemoResult:
     """The whole demo: held-out walk -> reconstruction (-> contact stage) -> files in out_dir -> metrics."""
     check_out_dir(out_dir)  # before the work, not after it
     model = load_model(model_path, threads=threads) if model_path else load_default_model(threads)
     clip = held_out_clip(seconds, seed, demo_segments(seconds), window=model.window)
-    result = evaluate(model, clip, steps=steps, seed=seed, contact=contact)
+    result = evaluate(model, clip, steps=steps, seed=seed, contact=contact, seam=seam)
     write_files(result, out_dir, model)
     return result

@@ -51,10 +51,10 @@ class AdaptiveReconstructor:
     """
 
     def __init__(self, model: Model, *, steps: Optional[int], sampler: str, w: float, seed: int,
-                 vertical_th: bool, hop: Optional[int] = None, catch_up: bool = False) -> None:
+                 vertical_th: bool, hop: Optional[int] = None, catch_up: bool = False, seam: int = 0) -> None:
         self.model = model
         self._options: Dict[str, Any] = {"sampler": sampler, "w": w, "seed": seed, "vertical_th": vertical_th,
-                                         "hop": hop, "catch_up": catch_up}
+                                         "hop": hop, "catch_up": catch_up, "seam": seam}
         self._rec = Reconstructor(model, steps=steps, **self._options)
         self._base = 0  # session frame of the current reconstructor's frame 0
         self._skip_until = 0  # session frames below this were published by an earlier reconstructor
@@ -79,6 +79,10 @@ class AdaptiveReconstructor:
     @property
     def hop(self) -> int:
         return self._rec.hop
+
+    @property
+    def seam(self) -> int:
+        return self._rec.seam
 
     @property
     def catch_up(self) -> bool:
@@ -127,6 +131,7 @@ class AdaptiveReconstructor:
         """Continue with `steps`; returns poses the new reconstructor finished while catching up."""
         old = self.steps
         self._caught_up += self._rec.caught_up
+        old_rec = self._rec
         self._rec = Reconstructor(self.model, steps=steps, **self._options)
         W = self.window
         E = self.emitted
@@ -139,6 +144,8 @@ class AdaptiveReconstructor:
         parts = []
         first = min(len(frames), W if E > self._segment else len(frames))
         parts.append(self.push(frames[:first]))  # the priming window (all published already)
+        if self.emitted == E:  # it repeated published frames only: its next seam continues from them
+            self._rec.continue_seam_from(old_rec)
         for lo in range(first, len(frames), self.hop):
             parts.append(self.push(frames[lo: lo + self.hop]))
         return _join(parts, self.emitted)

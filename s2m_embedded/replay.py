@@ -40,7 +40,7 @@ def reconstruct_windows(model: Model, insole: np.ndarray, *, steps: Optional[int
                         seed: int, vertical_th: bool,
                         on_poses: Callable[[Motion, int], None], contact: bool = False,
                         raw_parts: Optional[List[Motion]] = None, hop: Optional[int] = None,
-                        segments: Sequence[int] = (), ins: Optional[InsTrack] = None) -> Motion:
+                        segments: Sequence[int] = (), ins: Optional[InsTrack] = None, seam: int = 0) -> Motion:
     """Reconstruct the whole sequence window by window; on_poses(new poses, windows done) after each.
 
     With `contact`, each window's poses go through the causal contact stage first (as `s2m run`
@@ -48,7 +48,8 @@ def reconstruct_windows(model: Model, insole: np.ndarray, *, steps: Optional[int
     the frames after a clock gap (sequence.segment_starts), where reconstruction and the contact
     stage start afresh (sequence.py, "Segments"); no part given to on_poses spans one."""
     W = model.window
-    rec = Reconstructor(model, steps=steps, sampler=sampler, w=w, seed=seed, vertical_th=vertical_th, hop=hop)
+    rec = Reconstructor(model, steps=steps, sampler=sampler, w=w, seed=seed, vertical_th=vertical_th, hop=hop,
+                        seam=seam)
     stage = ContactStage(ins=ins) if contact else None
     parts: List[Motion] = []
     windows = 0
@@ -81,7 +82,8 @@ def reconstruct_windows(model: Model, insole: np.ndarray, *, steps: Optional[int
     emit(rec.flush())
     motion = Motion.concat(parts)
     motion.info = {"frames": len(motion), "windows": windows, "steps": rec.steps, "sampler": sampler, "w": w,
-                   "hop": rec.hop, "contact": ("ins" if ins is not None else "on") if contact else "off"}
+                   "hop": rec.hop, "seam_blend": rec.seam,
+                   "contact": ("ins" if ins is not None else "on") if contact else "off"}
     return motion
 
 
@@ -180,7 +182,7 @@ def replay_input(model: Model, model_file: Path, data: ReplayInput, sampling: ar
         motion = reconstruct_windows(model, frames.features, steps=sampling.steps, sampler=sampling.sampler,
                                      w=sampling.w, seed=sampling.seed, vertical_th=bool(sampling.vertical_th),
                                      on_poses=on_poses, contact=contact, raw_parts=raw_parts, hop=sampling.hop,
-                                     segments=segments, ins=ins)
+                                     segments=segments, ins=ins, seam=int(sampling.seam_blend))
         for sink in reversed(sinks):  # the last given first: a ring's readers see the end before a paced queue drains
             sink.close()
     except BaseException:
@@ -199,7 +201,8 @@ def replay_input(model: Model, model_file: Path, data: ReplayInput, sampling: ar
         "model": str(model_file), "model_name": model.config.get("name"), "normalizer_id": model.normalizer.id,
         "window": W, "diffusion_T": model.diffusion_steps, "steps": int(info["steps"]),
         "sampler": sampling.sampler, "w": sampling.w, "seed": sampling.seed, "hop": sampling.hop,
-        "vertical_th": bool(sampling.vertical_th), "gain": data.gain, "calibration_s": data.calibration_s,
+        "seam_blend": int(sampling.seam_blend), "vertical_th": bool(sampling.vertical_th), "gain": data.gain,
+        "calibration_s": data.calibration_s,
         "fps": FPS, "max_gap_s": data.max_gap_s, "clock_gaps": data.clock_gaps, "frames": F,
         "dropped_frames": frames.dropped, "held_frames": frames.held, "events": len(data.events),
         "contact": info["contact"],

@@ -48,10 +48,12 @@ from .model import Condition, Model
 from .noise import NoiseSource, SeededNoise
 from .parallel import Broken
 from .scheduler import make_scheduler
+from .seams import SEAM_ROWS, blend_seam
 
 F32 = np.float32
 FPS = 30.0
 VERTICAL_TH = 5.0  # normalized |d_y| below this is set to 0 with vertical_th (authors' option)
+MAX_SEAM = 50  # frames: at most half the authors' window
 
 
 @dataclass
@@ -158,6 +160,13 @@ def check_hop(hop: Optional[int], W: int) -> int:
     return int(hop)
 
 
+def check_seam(seam: int) -> int:
+    """Frames over which a window seam is blended (seams.py): 0 (off) .. MAX_SEAM, or an S2MError."""
+    if not 0 <= int(seam) <= MAX_SEAM:
+        raise S2MError(f"seam blend of {seam} frames: give 0 (off, the authors' windows) to {MAX_SEAM} frames")
+    return int(seam)
+
+
 def plan_windows(F: int, W: int, hop: Optional[int] = None) -> List[WindowPlan]:
     """The windows covering F frames (F >= W), in order; consecutive ones `hop` frames apart (default W/2)."""
     hop = check_hop(hop, W)
@@ -215,8 +224,9 @@ class _Sampler:
     """Runs the diffusion chain of a batch of consecutive windows, inpainting as it goes."""
 
     def __init__(self, model: Model, steps: Optional[int], sampler: str, w: float,
-                 noise: NoiseSource) -> None:
+                 noise: NoiseSource, before: int = 0) -> None:
         self.model, self.w, self.noise = model, float(w), noise
+        self.before = before  # inpainted rows just before each window's emitted ones also predicted (seams.py)
         self.sched = make_scheduler(sampler, model.diffusion_steps, steps)
         self.steps = len(self.sched.timesteps)
 
@@ -230,7 +240,7 @@ class _Sampler:
         x = np.stack([self.noise(p.index, 0) for p in plans]).astype(F32)
         traj = traj if traj is not None else Trajectory(self.steps, W)
         # inpainted frames' predictions are overwritten before use: the network skips them
-        keep_from = min(p.overlap for p in plans)
+        keep_from = max(0, min(p.overlap for p in plans) - self.before)
         for k, t in enumerate(self.sched.timesteps):
             self._inpaint(x, plans, carry, k)
             traj.put(k, x[-1])
@@ -296,7 +306,7 @@ def _check_insole(insole_raw: np.ndarray, where: str = "insole") -> np.ndarray:
 def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = None, sampler: str = "ddpm",
                 w: float = 1.0, seed: int = 0, noise: Optional[NoiseSource] = None,
                 vertical_th: bool = False, batch: Optional[int] = None, contact: bool = False,
-                hop: Optional[int] = None, segments: Sequence[int] = ()) -> Motion:
+                hop: Optional[int] = None, segments: Sequence[int] = (), seam: int = 0) -> Motion:
     """Reconstruct a whole recorded sequence: insole_raw [F, 50] dataset units -> exactly F poses.
 
     Windows `hop` frames apart (default W/2, the authors'; module docstring). `segments`: the frames
@@ -304,7 +314,9 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
     "Segments"), its root from the origin.
 
     The network's own output unless `contact` is set: then the contact stage (contact.py) plants the
-    feet the insoles say are down, with reference forces from the whole clip.
+    feet the insoles say are down, with reference forces from the whole clip. `seam` > 0: each
+    window's first emitted poses continue from the last pose emitted before them, the offset let go
+    over `seam` frames (seams.py); 0, the default, is the authors' output.
 
     Windows run in chunks of `batch` denoised together, one batched network call per step
     (default `model.call_windows`: three windows per core with worker processes, whose matrix
@@ -326,7 +338,7 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
         for a, b in zip(bounds[:-1], bounds[1:]):
             own = raw[a:b] if b - a >= W else np.concatenate([raw[a:b], np.repeat(raw[b - 1:b], W - (b - a), axis=0)])
             m = reconstruct(model, own, steps=steps, sampler=sampler, w=w, seed=seed, noise=noise,
-                            vertical_th=vertical_th, batch=batch, contact=contact, hop=hop)
+                            vertical_th=vertical_th, batch=batch, contact=contact, hop=hop, seam=seam)
             windows += int(m.info["windows"])
             parts.append(m.frames(0, b - a).shifted(start=a))
         motion = Motion.concat(parts)
@@ -334,7 +346,8 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
         return motion
     c_norm = model.normalizer.normalize_insole(raw)
     windows = np.stack([c_norm[p.start: p.start + W] for p in plans])  # [n_windows, W, 50]
-    core = _Sampler(model, steps, sampler, w, _make_noise(model, seed, noise))
+    seam = check_seam(seam)
+    core = _Sampler(model, steps, sampler, w, _make_noise(model, seed, noise), before=SEAM_ROWS if seam else 0)
     execution = model.execution
     starts = list(range(0, len(plans), batch))
     if execution.splits_windows and batch > 1 and len(plans) > 1:
@@ -383,7 +396,14 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
     x0_all = np.concatenate(x0s)
     disp_all = np.concatenate([model.displacement(cs) for _, cs in chunks])
     disp = np.concatenate([disp_all[p.index, p.emit_from:] for p in plans])
-    pose = np.concatenate([x0_all[p.index, p.emit_from:] for p in plans])
+    rows: List[np.ndarray] = []
+    for p in plans:  # in order: a seam is blended onto the pose emitted before it
+        x = x0_all[p.index]
+        new = x[p.emit_from:]
+        if seam and p.emit_from > 0:
+            new = blend_seam(new, x[p.emit_from - 1], rows[-1][-1], seam)
+        rows.append(new)
+    pose = np.concatenate(rows)
     motion = _to_motion(model, disp, pose, np.zeros(3, F32), 0, vertical_th)
     at = 0
     for p in plans:  # each window's emitted frames, in order
@@ -391,7 +411,7 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
         check_window_output(_slice(motion, at, at + n), p.index)
         at += n
     motion.info = {"frames": len(raw), "windows": len(plans), "steps": core.steps, "sampler": sampler, "w": w,
-                   "hop": hop}
+                   "hop": hop, "seam": seam}
     if contact:
         from .contact import apply_contact  # contact.py builds on this module's Motion
 
@@ -415,8 +435,11 @@ class Reconstructor:
 
     def __init__(self, model: Model, *, steps: Optional[int] = None, sampler: str = "ddpm", w: float = 1.0,
                  seed: int = 0, noise: Optional[NoiseSource] = None, vertical_th: bool = False,
-                 contact: bool = False, hop: Optional[int] = None, catch_up: bool = False) -> None:
+                 contact: bool = False, hop: Optional[int] = None, catch_up: bool = False,
+                 seam: int = 0) -> None:
         self.model = model
+        self.seam = check_seam(seam)
+        self._last_pose: Optional[np.ndarray] = None  # [63] the last emitted pose, model units (seams)
         self.hop = check_hop(hop, model.window)
         self.catch_up = bool(catch_up)
         self.caught_up = 0  # windows that emitted more than `hop` frames to catch up
@@ -426,7 +449,8 @@ class Reconstructor:
             from .contact import ContactStage  # contact.py builds on this module's Motion
 
             self._contact = ContactStage()
-        self._core = _Sampler(model, steps, sampler, w, _make_noise(model, seed, noise))
+        self._core = _Sampler(model, steps, sampler, w, _make_noise(model, seed, noise),
+                              before=SEAM_ROWS if self.seam else 0)
         self._buf = np.empty((0, 50), F32)  # the frames of the window being filled, and beyond
         self._buf_start = 0  # session frame index of _buf[0]
         self._received = 0
@@ -453,6 +477,11 @@ class Reconstructor:
         start = self._segment if self._segment_windows == 0 else self._emitted + self.hop - W
         return max(1, start + W - self._received)
 
+    def continue_seam_from(self, other: Reconstructor) -> None:
+        """Blend this reconstructor's next seam onto the last pose `other` emitted (a reconstructor
+        replacing `other` whose own windows so far only repeated frames `other` emitted)."""
+        self._last_pose = None if other._last_pose is None else other._last_pose.copy()
+
     def frames_usable(self) -> int:
         """The most frames a push can bring that the next window uses all of: frames_needed(), and
         with catch_up, once the segment's first window has run, up to W/2 - hop more."""
@@ -472,6 +501,7 @@ class Reconstructor:
         self._segment_windows = 0
         self._carry = None
         self._root = np.zeros(3, F32)
+        self._last_pose = None
         if self._contact is not None:
             from .contact import ContactStage
 
@@ -533,7 +563,11 @@ class Reconstructor:
         if isinstance(self._core.noise, SeededNoise):
             self._core.noise.forget(plan.index)
         end = W if keep is None else plan.emit_from + keep
-        m = _to_motion(self.model, disp[0, plan.emit_from:end], x0[0, plan.emit_from:end], self._root,
+        pose = x0[0, plan.emit_from:end]
+        if self.seam and plan.emit_from > 0 and self._last_pose is not None:
+            pose = blend_seam(pose, x0[0, plan.emit_from - 1], self._last_pose, self.seam)
+        self._last_pose = pose[-1].copy()
+        m = _to_motion(self.model, disp[0, plan.emit_from:end], pose, self._root,
                        self._emitted, self.vertical_th)
         check_window_output(m, self._windows)
         self._root = m.root[-1].copy()

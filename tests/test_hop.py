@@ -169,7 +169,8 @@ def test_replay_hop_option(small, tmp_path: Path) -> None:
     np.savez(src, insole=raw)
     out = tmp_path / "out.npz"
     done = subprocess.run([*CLI, "replay", str(src), "--model", str(path), "--steps", "2", "--hop", "3",
-                           "--contact", "off", "--quiet", "-o", str(out)], capture_output=True, text=True, timeout=120)
+                           "--contact", "off", "--seam-blend", "0", "--quiet", "-o", str(out)],
+                          capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     want = reconstruct(model, raw, steps=2, hop=3)
     got = np.load(out)
