@@ -15,6 +15,7 @@ from s2m_embedded import reference as ref
 from s2m_embedded.live import AdaptiveReconstructor, choose_setting
 from s2m_embedded.live_session import window_budget
 from s2m_embedded.random_bundle import model_config, random_bundle
+from s2m_embedded.seams import DEFAULT_SEAM_BLEND
 from s2m_embedded.sequence import Motion, Reconstructor, plan_windows, reconstruct
 
 F32 = np.float32
@@ -243,7 +244,8 @@ def test_run_with_a_hop_replays_to_the_same_poses(small, tmp_path: Path) -> None
         sim.kill()
     assert run.returncode == 0, run.stderr
     assert "hop 2" in run.stderr and "frame-to-pose latency" in run.stderr, run.stderr
-    assert "Hop: 2" in record.read_text(encoding="utf-8")
+    header = record.read_text(encoding="utf-8")
+    assert "Hop: 2" in header and f"Seam-blend: {DEFAULT_SEAM_BLEND}" in header  # the replay repeats both
     replay = subprocess.run([*CLI, "replay", str(record), "--quiet", "--contact", "on",
                              "-o", str(tmp_path / "replay.npz")],
                             capture_output=True, text=True, timeout=120)
