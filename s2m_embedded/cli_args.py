@@ -50,10 +50,11 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     add_contact_argument(parser)
 
 
-def add_seam_argument(parser: argparse.ArgumentParser) -> None:
+def add_seam_argument(parser: argparse.ArgumentParser, recorded: bool = True) -> None:
+    own = "; a --record file's own" if recorded else ""
     parser.add_argument("--seam-blend", type=int, metavar="FRAMES",
                         help="each window's first poses continue from the last pose emitted before them, the "
-                        f"difference let go over FRAMES frames (default {DEFAULT_SEAM_BLEND}; a --record file's own; "
+                        f"difference let go over FRAMES frames (default {DEFAULT_SEAM_BLEND}{own}; "
                         "0: the windows as the network makes them, the authors' output)")
 
 
@@ -134,7 +135,7 @@ def resolve_sampling(args: argparse.Namespace, model: Model, header: Optional[Di
 
 
 def check_sampling_args(args: argparse.Namespace, model: Model) -> None:
-    """--steps, --hop and --w against the model."""
+    """--steps, --hop, --seam-blend and --w against the model."""
     T = model.diffusion_steps
     if args.steps is not None and not 1 <= args.steps <= T:
         raise S2MError(f"--steps {args.steps}: this model's chain has {T} steps; give 1..{T}")

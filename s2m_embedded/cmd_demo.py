@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", metavar="BUNDLE", help="another .s2m.npz bundle (default: the bundled demo model)")
     parser.add_argument("--threads", type=int, default=None,
                         help="compute cores (default: $S2M_THREADS, else one or all, whichever is measured faster)")
-    add_seam_argument(parser)
+    add_seam_argument(parser, recorded=False)
     add_contact_argument(parser)
 
 

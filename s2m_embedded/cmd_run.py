@@ -289,6 +289,7 @@ def run(args: argparse.Namespace) -> int:
         status_done.set()
         status.join()
         config["step_changes"] = [list(c) for c in recon.changes]
+        config["caught_up_windows"] = recon.caught_up  # a replay repeats the poses up to the first of them
         config["frames"] = publisher.published
         written = close_all(sinks)  # the ring first: its readers see the end while the files are written
         if net is not None:

@@ -25,10 +25,10 @@ only), flat foot (both) and push-off (toes only) are told apart. From that:
   measured body steps instead of the Motion's, blended by the INS's eased weight; where its weight
   is 0 the stage is exactly the one without it.
 - swinging feet from the insoles' INS (`InsTrack.foot_rel`, offline only): where each foot's own INS
-  is trusted, an unlocked foot's ankle goes `ins_swing_share` of the way from the network's place to
-  where the root, the network's mean ankle spacing and the INS's place of that foot against the body
-  put it (at least as high as the INS lifts it), so it swings nearer as far and as fast as the
-  measured foot; its new anchors are placed where that lands it. The
+  is trusted, an unlocked foot's ankle goes `ins_swing_share` of the way across the floor from the
+  network's place to where the root, the network's mean ankle spacing and the INS's place of that
+  foot against the body put it, and is at least as high as the INS lifts it, so it swings nearer
+  as far and as fast as the measured foot; its new anchors are placed where that lands it. The
   offset between where a planted foot stood and where its INS puts it is carried into the swing and
   let go over it (`off_decay` a frame), so the foot leaves the floor without a jump.
 - legs: the locked ankle is moved onto its target by analytic two-bone IK (hip-knee-ankle, the knee
@@ -101,10 +101,11 @@ class ContactParams:
     # also keeps a planted leg that cannot reach its anchor from dragging the body back
     ins_root_hold: float = 0.4
     root_trust: float = 1.0  # each new anchor moves this share of the way to the model's root path
-    # the share of the way a swinging foot goes from the network's place to its own INS's (where that
-    # is trusted): on the demo model's held-out clips the whole way put the leg joints 0.5 cm further
-    # from the truth than the network's (the INS places the foot against the mean of both feet, not
-    # against the pelvis), half of it 0.1 cm, while the real walks' swing speed went from 205 to 194 cm/s
+    # the share of the way a swinging foot goes across the floor from the network's place to its own
+    # INS's (where that is trusted; its height above the stances is taken whole): on the demo model's
+    # held-out clips the whole way put the leg joints 0.5 cm further from the truth than the network's
+    # (the INS places the foot against the mean of both feet, not against the pelvis), half of it
+    # 0.06 cm, while the real normal walk's swing speed went from 205 to 191 cm/s
     ins_swing_share: float = 0.5
     percentile: float = 95.0  # the reference force: this percentile of a foot's total force
     history_frames: int = 1800  # live: reference forces from at most this many recent frames
@@ -541,8 +542,10 @@ class ContactStage:
                 here = [new_root[0] + a[0], new_root[1] + a[1], new_root[2] + a[2]]
                 g = gw[k]
                 if g > 0.0:
+                    # the INS's height above the stances is the foot's own: taken by its full weight
+                    gh = sw_weight[f][k]  # type: ignore[index]
                     up = max(here[1], ankle_clear + sw_height[f][k])
-                    here = [here[0] + g * (sw[k][0] - here[0]), here[1] + g * (up - here[1]),
+                    here = [here[0] + g * (sw[k][0] - here[0]), here[1] + gh * (up - here[1]),
                             here[2] + g * (sw[k][1] - here[2])]
                 w = weights[k]
                 if not (ft.heel_pivot or ft.toe):

@@ -12,9 +12,10 @@ already published (its output there is discarded, only its root is aligned to th
 one), so the inpainting chain restarts one window back (never before the current segment's first
 frame: after a clock gap, `new_segment`, nothing reaches back across it). With a hop below W/2
 a window due while more frames wait emits them all (up to W/2, `catch_up`, sequence.py "Catching
-up"), so a slow window is paid for once rather than by a backlog; at the minimum steps, with
-windows slower than even W/2 frames of input, the governor only reports that the latency grows.
-No frame is ever skipped.
+up"), so a slow window is paid for once rather than by a backlog. The governor still judges each
+window against its hop's budget (the latency the hop promises), so it lowers the steps, and at the
+minimum steps reports that the latency grows, whenever windows take more than that budget, even
+while catching up keeps the backlog from growing. No frame is ever skipped.
 
 A latency target (`s2m run --latency SECONDS`, the mean frame-to-pose latency of status.py): a
 frame waits on average (h - 1) / 2 frames for its window, then the window's computation, so
@@ -128,7 +129,8 @@ class AdaptiveReconstructor:
         return self._adopt(self._rec.flush())
 
     def set_steps(self, steps: int) -> Motion:
-        """Continue with `steps`; returns poses the new reconstructor finished while catching up."""
+        """Continue with `steps`; returns poses the new reconstructor finished beyond the published ones
+        while it re-ran the frames since one window back."""
         old = self.steps
         self._caught_up += self._rec.caught_up
         old_rec = self._rec

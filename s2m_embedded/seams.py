@@ -31,8 +31,9 @@ import numpy as np
 
 F32 = np.float32
 SEAM_ROWS = 1  # rows before a window's emitted ones that the network also predicts when blending
-# The command line's default: on the demo model's held-out clips it takes the legs' acceleration at
-# hop 50 from 1.41x to 1.29x the truth's (hop 6: 2.83x to 1.91x) for 0.04 cm of MPJPE_legs (0.17).
+# The command line's default: on the demo model's held-out clips (benchmarks/hop_latency.py --parts
+# quality) it takes the legs' jitter at hop 50 from 1.36x to 1.25x the truth's (hop 6: 2.68x to
+# 1.86x) for 0.04 cm of MPJPE_legs (hop 6: 0.17 cm).
 DEFAULT_SEAM_BLEND = 4
 
 

@@ -23,7 +23,8 @@ window is due. With `catch_up` the next window then emits all of them (at most W
 still inpaints its first W - n frames from the one before, as a window of hop n would), so one
 slow window costs one window's delay instead of a backlog that drains at the rate the machine is
 faster than real time. The poses then differ from `reconstruct` with the fixed hop from that
-window on (they are those of a window of the larger hop); without a backlog nothing changes.
+window on (they are those of a window of the larger hop); a session whose windows never have
+more than their hop of frames waiting gets exactly the fixed hop's poses.
 
 Segments. A clock gap in the input (no insole sample for longer than --max-gap: the frames skip
 the time between, the first after it flagged FLAG_INPUT_GAP) ends a segment, and reconstruction
@@ -424,7 +425,8 @@ def reconstruct(model: Model, insole_raw: np.ndarray, *, steps: Optional[int] = 
 class Reconstructor:
     """Streaming reconstruction: `push(frames)` as insole frames arrive, `flush()` at the end.
 
-    Gives the same poses as `reconstruct` on the same input, noise and `hop`: a window runs as soon
+    Gives the same poses as `reconstruct` on the same input, noise, `hop` and `seam` (without
+    `catch_up`, or with it where no push brings more than a window needs): a window runs as soon
     as its W frames are in (the first after W frames, each later one `hop` frames after the one
     before, emitting those `hop` frames); `flush` runs the clip-end window for the frames left over.
     With `catch_up`, a push that brings more than the next window needs runs one window emitting

@@ -124,19 +124,24 @@ def test_swinging_feet_follow_their_own_ins_where_the_legs_do_not_swing(jog) -> 
     truth = clip.joints.astype(np.float64)
     raw = _still_legs(clip)
     body_only = _placed(contact.apply_contact(raw, clip.insole, ins=replace(track, foot_rel=None)))
+    # the default share (half the way to each foot's own INS) and the whole way
     fused = contact.apply_contact(raw, clip.insole, ins=track)
     j = _placed(fused)
+    whole = _placed(contact.apply_contact(raw, clip.insole, ins=track,
+                                          params=contact.ContactParams(ins_swing_share=1.0)))
     true_swing = _swing_speed(truth, clip.insole)
     assert _swing_speed(raw.global_joints, clip.insole) < 0.5 * true_swing  # the legs hardly swing
-    assert abs(_swing_speed(j, clip.insole) - true_swing) < 0.2 * true_swing  # the lock eases out and in
-    legs_body, legs = (compute_metrics(x, truth)["MPJPE_legs"] for x in (body_only, j))
-    assert legs < 0.6 * legs_body
+    for x in (j, whole):
+        assert abs(_swing_speed(x, clip.insole) - true_swing) < 0.2 * true_swing  # the lock eases out and in
+    legs_body, legs, legs_whole = (compute_metrics(x, truth)["MPJPE_legs"] for x in (body_only, j, whole))
+    assert legs < 0.6 * legs_body and legs_whole < 0.6 * legs_body
     # a swinging foot clears the floor as the truth's does, and lands where it stands
     stance = contact.stance_mask(clip.insole)
     for k, a in enumerate((3, 7)):
-        lift, true_lift = (np.percentile(x[~stance[:, k], a, 1], 95) - np.median(x[stance[:, k], a, 1])
-                           for x in (j, truth))
-        assert abs(lift - true_lift) < 0.05
+        for x in (j, whole):  # the height the INS measures is taken whole at any share
+            lift, true_lift = (np.percentile(y[~stance[:, k], a, 1], 95) - np.median(y[stance[:, k], a, 1])
+                               for y in (x, truth))
+            assert abs(lift - true_lift) < 0.05
     # a stance ankle rolls with these averaged feet as it does without the feet's INS
     assert contact.skate(j, clip.insole) < contact.skate(body_only, clip.insole) + 1.5
     assert np.median(np.abs(sole_heights(fused.global_joints)[stance.all(axis=1)])) < 0.01

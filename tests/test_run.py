@@ -217,7 +217,7 @@ def test_behind_at_fixed_steps_a_small_hop_catches_up(bundles: dict, walk: Path,
                                                        catch_up: str) -> None:
     sim, device = simulate(walk, speed=20)  # a hop of 2 frames every 3 ms: no window is that fast
     out = tmp_path / "caught.npz"
-    run = Proc([*CLI, "run", "--model", str(bundles[64]), "--port", device, "--steps", "16", "--min-steps", "16",
+    run = Proc([*CLI, "run", "--model", str(bundles[64]), "--port", device, "--steps", "64", "--min-steps", "64",
                 "--hop", "2", "--catch-up", catch_up, "--contact", "off", "--duration", "4", "-o", str(out)])
     try:
         assert run.finish(timeout=60) == 0, run.stderr
@@ -230,11 +230,13 @@ def test_behind_at_fixed_steps_a_small_hop_catches_up(bundles: dict, walk: Path,
     frames = len(npz["global_joints"])
     np.testing.assert_allclose(np.diff(npz["t"]), 1 / 30, atol=1e-6)  # every frame still there
     regular = (frames - 20) // 2  # windows of 2 frames after the first 20
+    caught_config = json.loads(str(npz["config"]))["caught_up_windows"]
     if catch_up == "on":
         caught = int(re.search(r"caught up: (\d+) of (\d+) windows", text).group(1))
         assert 0 < caught <= windows < regular / 2, text  # most windows took the backlog at once
+        assert caught_config == caught
     else:
-        assert "caught up" not in text and windows >= regular, text
+        assert "caught up" not in text and windows >= regular and caught_config == 0, text
 
 
 def test_user_errors_are_one_line_with_exit_2(bundles: dict, tmp_path: Path) -> None:

@@ -145,3 +145,16 @@ def test_a_session_recorded_without_the_key_replays_unblended(small) -> None:
     assert resolved({}) == DEFAULT_SEAM_BLEND  # a plain recording
     assert resolved({"Steps": "4", "Hop": "6"}) == 0  # a session from before seams were blended
     assert resolved({"Steps": "4", "Seam-blend": "3"}) == 3
+
+
+def test_seams_restart_with_a_segment(small) -> None:
+    _, model, raw = small
+    cut = 29
+    offline = reconstruct(model, raw, steps=3, seed=4, hop=3, seam=4, segments=[cut])
+    for a, b in ((0, cut), (cut, len(raw))):  # each segment is what its frames give alone
+        alone = reconstruct(model, raw[a:b], steps=3, seed=4, hop=3, seam=4)
+        np.testing.assert_allclose(offline.relative_joints[a:b], alone.relative_joints, atol=2e-5)
+    rec = Reconstructor(model, steps=3, seed=4, hop=3, seam=4)
+    parts = [rec.push(raw[:cut]), rec.new_segment(), rec.push(raw[cut:]), rec.flush()]
+    live = Motion.concat([p for p in parts if len(p)])
+    np.testing.assert_allclose(live.relative_joints, offline.relative_joints, atol=2e-5)
