@@ -56,12 +56,12 @@ NOMINAL = HeldOut()
 
 
 def clip_metrics(model: Model, seeds: Sequence[int], seconds: float, steps: int,
-                 held: HeldOut = NOMINAL) -> Dict[str, object]:
+                 held: HeldOut = NOMINAL, seam: int = 0) -> Dict[str, object]:
     """Mean of each metric over the clips, and the per-clip rows."""
     rows = []
     for seed in seeds:
         clip = held.clip(seconds, seed, model.window)
-        r = evaluate(model, clip, steps=steps, seed=seed)
+        r = evaluate(model, clip, steps=steps, seed=seed, seam=seam)
         rows.append({"seed": seed, **r.metrics, "baseline_MPJPE": r.baseline["MPJPE"],
                      "baseline_MPJPE_legs": r.baseline["MPJPE_legs"], "seconds": r.seconds_reconstructing})
         print(f"  steps {steps:3d} seed {seed}: " + " ".join(f"{k} {r.metrics[k]:.2f}" for k in METRIC_NAMES)
@@ -71,11 +71,11 @@ def clip_metrics(model: Model, seeds: Sequence[int], seconds: float, steps: int,
 
 
 def walk_drift(model: Model, seeds: Sequence[int], seconds: float, steps: int,
-               held: HeldOut = NOMINAL) -> Dict[str, object]:
+               held: HeldOut = NOMINAL, seam: int = 0) -> Dict[str, object]:
     rows = []
     for seed in seeds:
         clip = held.clip(seconds, seed, model.window, [("walk", seconds)])
-        r = evaluate(model, clip, steps=steps, seed=seed)
+        r = evaluate(model, clip, steps=steps, seed=seed, seam=seam)
         share = r.root_error_m / r.travelled_m
         rows.append({"seed": seed, "travelled_m": r.travelled_m, "error_m": r.root_error_m, "share": share,
                      "MRPE_cm": r.metrics["MRPE"]})
@@ -132,6 +132,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--inputs", choices=("true", "replay"), default="true",
                    help="the insoles' true world frame (as s2m demo) or read as a replay reads the recording")
     p.add_argument("--json", help="also write the results here")
+    p.add_argument("--seam-blend", type=int, default=0, metavar="FRAMES",
+                   help="window seams blended over FRAMES frames (default 0: the model's windows as the authors' "
+                   "loop joins them; the command line blends over 4, seams.py)")
     args = p.parse_args(argv)
     held = HeldOut(args.clips_kind, args.inputs)
     model = load_model(args.model, threads=args.threads)
@@ -140,9 +143,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     results: Dict[str, object] = {"model": args.model, "clips": {}, "seconds": args.seconds,
                                   "clips_kind": args.clips_kind, "inputs": args.inputs}
     for s in args.steps:
-        results["clips"][str(s)] = clip_metrics(model, seeds, args.seconds, s, held)  # type: ignore[index]
+        results["clips"][str(s)] = clip_metrics(model, seeds, args.seconds, s, held, args.seam_blend)  # type: ignore[index]
     walk_seeds = list(range(args.walk_seed, args.walk_seed + args.walks))
-    results["walk"] = walk_drift(model, walk_seeds, args.walk_seconds, args.steps[0], held)
+    results["walk"] = walk_drift(model, walk_seeds, args.walk_seconds, args.steps[0], held, args.seam_blend)
     lines = summarize(results, args.steps)
     results["summary"] = lines
     results["wall_s"] = time.perf_counter() - started
