@@ -119,12 +119,18 @@ def _source_options(args: argparse.Namespace) -> SourceOptions:
                          columns=args.columns)
 
 
-def _warm_up(model: Any) -> None:
-    """One throwaway 1-step window before the port opens: the first live window then runs at the
-    speed of the others instead of also paying for first-use costs (buffers, worker start-up)."""
+WARM_UP_STEPS = 8  # the core chooser measures both core counts within its first 7 calls of a kind
+
+
+def _warm_up(model: Any, hop: int, seam: int) -> None:
+    """Two throwaway windows before the port opens, a first one and one `hop` later, of
+    WARM_UP_STEPS steps: the live windows then run at their own speed instead of also paying for
+    first-use costs (buffers of each shape, worker start-up, the core chooser's first measurements
+    of both core counts), which the step governor would take for a slow machine."""
     W = model.window
-    frames = np.broadcast_to(model.normalizer.insoles_mean.astype(np.float32), (W, 50))
-    Reconstructor(model, steps=1).push(np.ascontiguousarray(frames))
+    frames = np.broadcast_to(model.normalizer.insoles_mean.astype(np.float32), (W + hop, 50))
+    steps = min(WARM_UP_STEPS, model.diffusion_steps)
+    Reconstructor(model, steps=steps, hop=hop, seam=seam).push(np.ascontiguousarray(frames))
 
 
 def _choose_for_latency(args: argparse.Namespace, model: Any, given: Dict[str, Optional[int]],
@@ -194,10 +200,10 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(model_file, threads=args.threads)
     given = {"hop": args.hop, "steps": args.steps}
     resolve_sampling(args, model)
-    _warm_up(model)
     printer = Printer(sys.stderr)
     if args.latency is not None:
         _choose_for_latency(args, model, given, printer)
+    _warm_up(model, args.hop, args.seam_blend)
     gain = DEFAULT_GAIN if args.gain is None else args.gain
     calibration_s = DEFAULT_CALIBRATION_S if args.calibration is None else args.calibration
     max_gap_s = MAX_CLOCK_GAP_S if args.max_gap is None else args.max_gap

@@ -198,8 +198,15 @@ class StepGovernor:
         self.mean_s = 0.0  # mean time of the recent windows
         self._recent: Deque[Tuple[float, int]] = collections.deque(maxlen=SMOOTHING_WINDOWS)
 
-    def observe(self, window_s: float, budget_s: float, backlog_frames: int, hop: int) -> Optional[int]:
-        """After a window: the new step count, or None to keep the current one."""
+    def observe(self, window_s: float, budget_s: float, backlog_frames: int, hop: int,
+                first: bool = False) -> Optional[int]:
+        """After a window: the new step count, or None to keep the current one. A segment's `first`
+        window is not judged: it predicts all its W frames (a later one only those it emits) and
+        passes all of them through the contact stage, so it takes longer than any window after it
+        (at the authors' size 0.54 s against 0.16 s), and acting on it lowered the steps of a whole
+        session for a cost paid once."""
+        if first:
+            return None
         self._recent.append((window_s, backlog_frames))
         self.mean_s = float(np.mean([w for w, _ in self._recent]))
         way_over = window_s > WAY_OVER_BUDGETS * budget_s

@@ -261,6 +261,7 @@ def run_session(recon: AdaptiveReconstructor, governor: StepGovernor, frames: qu
             n = next((k for k in range(1, n) if backlog[k][0].flags & FLAG_INPUT_GAP), n)  # one segment a push
             chunk = [backlog.popleft() for _ in range(n)]
             publisher.pending.extend(chunk)
+            first = recon.emitted <= recon.segment_start  # this push runs the segment's first window
             t0 = time.monotonic()
             motion = recon.push(np.stack([f.features for f, _ in chunk]))
             window_s = time.monotonic() - t0
@@ -274,7 +275,7 @@ def run_session(recon: AdaptiveReconstructor, governor: StepGovernor, frames: qu
                 counters.budget_s = budget
             waiting = len(backlog) + frames.qsize()
             # stopping: no new steps (a seam after the last window would have no pose to mark)
-            new_steps = None if stop.is_set() else governor.observe(window_s, budget, waiting, hop)
+            new_steps = None if stop.is_set() else governor.observe(window_s, budget, waiting, hop, first=first)
             if new_steps is not None:
                 old = recon.steps
                 printer(f"BEHIND: windows take {governor.mean_s:.3f} s of a {budget:.3f} s budget, {waiting} "

@@ -20,21 +20,32 @@ def _drive(chooser: CoreChooser, seconds: dict, calls: int) -> list:
 
 
 def test_keeps_all_cores_while_they_are_faster_and_probes_one() -> None:
-    chooser = CoreChooser(2, probe=10)
+    chooser = CoreChooser(2, probe=20, keep=3)
     picks = _drive(chooser, {2: 0.007, 1: 0.013}, 100)
-    assert picks[:2] == [2, 2] and picks[2] == 1  # both measured early, the preferred one first
-    assert 9 <= picks.count(1) <= 11  # and one probe every 10 calls
+    assert picks[:5] == [2, 2, 1, 1, 1]  # both measured early, the preferred one first
+    assert picks[20:23] == [1, 1, 1] and picks[23] == 2  # a probe: 3 calls in a row every 20
+    assert picks.count(1) == 3 + 4 * 3
     assert chooser.choices()[KIND] == 2
 
 
 def test_moves_to_one_core_when_the_split_call_is_slowed_and_back_when_it_recovers() -> None:
-    chooser = CoreChooser(2, probe=8)
+    chooser = CoreChooser(2, probe=8, keep=3)
     _drive(chooser, {2: 0.007, 1: 0.013}, 20)
     assert chooser.choices()[KIND] == 2
     picks = _drive(chooser, {2: 0.080, 1: 0.045}, 40)  # other programs on the cores: meetings wait
-    assert chooser.choices()[KIND] == 1 and picks[-8:].count(1) >= 7
+    assert chooser.choices()[KIND] == 1 and picks[-8:].count(1) >= 5
     _drive(chooser, {2: 0.007, 1: 0.013}, 80)  # quiet again: the probes see it
     assert chooser.choices()[KIND] == 2
+
+
+def test_a_moment_of_slow_split_calls_costs_one_probe_period() -> None:
+    chooser = CoreChooser(2, probe=24, keep=5)
+    _drive(chooser, {2: 0.007, 1: 0.013}, 30)
+    _drive(chooser, {2: 0.080, 1: 0.013}, 5)  # a burst of input or another program, briefly
+    assert chooser.choices()[KIND] == 1
+    picks = _drive(chooser, {2: 0.007, 1: 0.013}, 30)  # all quiet again
+    # the next probe measures both cores afresh: back on them at once, not after `keep` probes
+    assert chooser.choices()[KIND] == 2 and picks[-5:] == [2] * 5
 
 
 def test_margin_keeps_a_choice_against_a_near_tie() -> None:

@@ -306,6 +306,7 @@ def test_adaptive_reconstructor_is_the_plain_one_until_the_steps_change(bundles:
 
 def test_step_governor() -> None:
     g = StepGovernor(steps=100, min_steps=10)
+    assert g.observe(30.0, 1.67, 0, 50, first=True) is None and g.steps == 100  # a first window is not judged
     assert [g.observe(1.0, 1.67, 0, 50) for _ in range(3)] == [None] * 3  # within budget
     # slower windows: the mean of the last 4 must pass 90% of the budget twice before anything changes
     assert [g.observe(t, 1.67, 0, 50) for t in (2.0, 2.2)] == [None, None]

@@ -42,9 +42,12 @@ WINDOWS_PER_CORE = 3
 MIN_ROWS_PER_CORE = 64  # below this a share's products are too small to pay for a meeting per layer
 
 
+KIND_ROWS = 8  # calls whose last layers start within this many frames of each other are one kind
+
+
 class CoreChooser:
     """All cores or one, per kind of call, from the calls' own times: the cheaper one, and the other
-    once every `probe` calls so that its figure stays current.
+    `keep` calls in a row every `probe` calls so that its figure stays current.
 
     A call split by token rows meets once per layer, so it runs only as fast as its slowest
     process is scheduled: while other programs keep the cores busy, each meeting waits for a
@@ -52,24 +55,34 @@ class CoreChooser:
     windows, d 256): 79.6 ms median per step on two processes against 45.3 ms on one, and on a
     quiet machine 7 against 13 ms (docs/performance.md). Each choice's figure is the median of its
     last `keep` calls, so that one lucky or unlucky call does not flip the choice, and the choice
-    changes only when the other is `margin` faster.
+    changes only when the other is `margin` faster. A probe is `keep` calls in a row and replaces
+    the other's figure: probed one call at a time, the figure of the choice left behind kept the
+    calls that made it lose for `keep` probes, and a live session whose two-process calls were slowed
+    for a moment (a burst of input, another program) stayed on one core for hundreds of calls at
+    the authors' size, its windows taking 0.25 s where two processes take 0.16 s.
     """
 
-    def __init__(self, cores: int, probe: int = 48, keep: int = 5, margin: float = 0.9) -> None:
+    def __init__(self, cores: int, probe: int = 96, keep: int = 5, margin: float = 0.75) -> None:
         self.cores, self.probe, self.keep, self.margin = cores, probe, keep, margin
-        # kind -> [choice, {cores: the last `keep` seconds}, calls]
+        # kind -> [choice, {cores: the last `keep` seconds}, calls, calls left in the probe]
         self._kinds: Dict[Tuple[int, int, int], List[Any]] = {}
         self.calls = self.one_core_calls = 0
 
     def pick(self, kind: Tuple[int, int, int]) -> int:
-        state = self._kinds.setdefault(kind, [self.cores, {}, 0])
-        choice, seen, calls = state
+        state = self._kinds.setdefault(kind, [self.cores, {}, 0, 0])
+        choice, seen, calls, probing = state
         state[2] = calls + 1
         other = 1 if choice == self.cores else self.cores
-        # the first calls measure both (two of the preferred first: a first call warms caches up)
-        if len(seen) < 2 and calls >= 2:
+        if probing:
+            state[3] = probing - 1
             return other
-        return other if calls and calls % self.probe == 0 else choice
+        # the first calls measure both (two of the preferred first: a first call warms caches up),
+        # then every `probe` calls the other again, afresh
+        if (other not in seen and calls >= 2) or (calls and calls % self.probe == 0):
+            seen.pop(other, None)
+            state[3] = self.keep - 1
+            return other
+        return choice
 
     def record(self, kind: Tuple[int, int, int], n: int, seconds: float) -> None:
         self.calls += 1
@@ -79,8 +92,8 @@ class CoreChooser:
         seen.setdefault(n, collections.deque(maxlen=self.keep)).append(seconds)
         choice = state[0]
         other = 1 if choice == self.cores else self.cores
-        if other in seen and choice in seen and statistics.median(seen[other]) < self.margin * statistics.median(
-                seen[choice]):
+        if state[3] == 0 and other in seen and choice in seen and statistics.median(seen[other]) < \
+                self.margin * statistics.median(seen[choice]):
             state[0] = other
 
     def choices(self) -> Dict[Tuple[int, int, int], int]:
@@ -246,7 +259,7 @@ class Execution:
         B = len(x)
         n = min(cores or self.cores, self.cores, max(B, self.shape.tokens // MIN_ROWS_PER_CORE))
         if cores is None and n > 1 and self.chooser is not None:
-            kind = (B, conditioned, keep_from)
+            kind = (B, conditioned, keep_from // KIND_ROWS)  # a window caught up costs what its hop's does
             n = min(n, self.chooser.pick(kind))
             t0 = time.perf_counter()
             out = self._call(x, t, cond_keys, cond_values, conditioned, keep_from, n)
