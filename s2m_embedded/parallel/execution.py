@@ -55,14 +55,15 @@ class CoreChooser:
     windows, d 256): 79.6 ms median per step on two processes against 45.3 ms on one, and on a
     quiet machine 7 against 13 ms (docs/performance.md). Each choice's figure is the median of its
     last `keep` calls, so that one lucky or unlucky call does not flip the choice, and the choice
-    changes only when the other is `margin` faster. A probe is `keep` calls in a row and replaces
+    changes only when the other is `margin` faster. A probe is `keep` calls in a row (every 240
+    calls: the same share of the calls as one every 48) and replaces
     the other's figure: probed one call at a time, the figure of the choice left behind kept the
     calls that made it lose for `keep` probes, and a live session whose two-process calls were slowed
     for a moment (a burst of input, another program) stayed on one core for hundreds of calls at
     the authors' size, its windows taking 0.25 s where two processes take 0.16 s.
     """
 
-    def __init__(self, cores: int, probe: int = 96, keep: int = 5, margin: float = 0.75) -> None:
+    def __init__(self, cores: int, probe: int = 240, keep: int = 5, margin: float = 0.75) -> None:
         self.cores, self.probe, self.keep, self.margin = cores, probe, keep, margin
         # kind -> [choice, {cores: the last `keep` seconds}, calls, calls left in the probe]
         self._kinds: Dict[Tuple[int, int, int], List[Any]] = {}
